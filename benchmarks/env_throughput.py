@@ -1,0 +1,120 @@
+"""Env throughput: MJX steps/s per game against batch size, beside MuJoCo's C engine on all CPU cores.
+
+One env step = 5 physics steps. MJX is timed on a jitted `lax.scan` of the vmapped game step (observations and
+rewards included: the cost a learner pays) under uniform random actions; MuJoCo C is timed with
+`mujoco.rollout` over one MjData per CPU core, on physics alone (its lower bound). The JIT compile time of each
+game's step is recorded too. Results: `benchmarks/results/env_throughput.json` (the device and card named).
+
+    python benchmarks/env_throughput.py                       # defaults for the device found
+    python benchmarks/env_throughput.py --games sumo-ants --batches 256 1024 --steps 100
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pathlib
+import platform
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from mujoco import rollout
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
+import envs  # noqa: E402
+from envs.base import FRAME_SKIP  # noqa: E402
+
+
+def device_info() -> dict:
+  dev = jax.devices()[0]
+  return {"platform": dev.platform, "device_kind": dev.device_kind, "device_count": jax.device_count(),
+          "cpu_cores": os.cpu_count(), "host": platform.node(), "jax": jax.__version__,
+          "mujoco": mujoco.__version__}
+
+
+def mjx_throughput(game, batch: int, steps: int) -> dict:
+  step = jax.vmap(game.step)
+
+  def run(state, key):
+    def body(s, k):
+      a = jax.random.uniform(k, (batch, 2, game.act_dim), minval=game.ctrl_low, maxval=game.ctrl_high)
+      return step(s, a), ()
+    state, _ = jax.lax.scan(body, state, jax.random.split(key, steps))
+    return state
+
+  reset = jax.jit(jax.vmap(game.reset))
+  state = reset(jax.random.split(jax.random.PRNGKey(0), batch))
+  t0 = time.perf_counter()
+  compiled = jax.jit(run).lower(state, jax.random.PRNGKey(1)).compile()
+  compile_s = time.perf_counter() - t0
+  state = jax.block_until_ready(compiled(state, jax.random.PRNGKey(2)))  # warm up
+  times = []
+  for rep in range(3):
+    t0 = time.perf_counter()
+    state = jax.block_until_ready(compiled(state, jax.random.PRNGKey(3 + rep)))
+    times.append(time.perf_counter() - t0)
+  best = float(np.median(times))
+  nonfinite = float(jnp.mean(state.info["nonfinite"]))
+  return {"batch": batch, "steps": steps, "compile_s": compile_s, "seconds": best,
+          "env_steps_per_s": batch * steps / best, "physics_steps_per_s": batch * steps * FRAME_SKIP / best,
+          "nonfinite_share_at_end": nonfinite}
+
+
+def c_throughput(game, batch: int, steps: int, threads: int) -> dict:
+  model = game.mj_model
+  datas = [mujoco.MjData(model) for _ in range(threads)]
+  spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+  state0 = np.zeros(mujoco.mj_stateSize(model, spec))
+  mujoco.mj_getState(model, datas[0], state0, spec)
+  rng = np.random.default_rng(0)
+  init = np.tile(state0, (batch, 1))
+  low, high = model.actuator_ctrlrange[:, 0], model.actuator_ctrlrange[:, 1]
+  ctrl = np.repeat(rng.uniform(low, high, size=(batch, steps, model.nu)), FRAME_SKIP, axis=1)
+  rollout.rollout(model, datas, init[:threads], ctrl[:threads, :10])  # warm up the pool
+  t0 = time.perf_counter()
+  rollout.rollout(model, datas, init, ctrl)
+  seconds = time.perf_counter() - t0
+  return {"batch": batch, "steps": steps, "threads": threads, "seconds": seconds,
+          "env_steps_per_s": batch * steps / seconds, "physics_steps_per_s": batch * steps * FRAME_SKIP / seconds}
+
+
+def main(argv=None):
+  on_gpu = jax.devices()[0].platform == "gpu"
+  p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+  p.add_argument("--games", nargs="+", default=list(envs.ALL_ENVS), choices=list(envs.ALL_ENVS))
+  p.add_argument("--batches", nargs="+", type=int,
+                 default=[256, 1024, 4096, 8192, 16384] if on_gpu else [4, 16])
+  p.add_argument("--steps", type=int, default=100 if on_gpu else 20, help="env steps per timed scan")
+  p.add_argument("--c-batch", type=int, default=256 if on_gpu else 16, help="rollouts for MuJoCo C")
+  p.add_argument("--out", default=str(pathlib.Path(__file__).parent / "results" / "env_throughput.json"))
+  args = p.parse_args(argv)
+  threads = os.cpu_count() or 1
+  results = {"device": device_info(), "games": {}}
+  for name in args.games:
+    game = envs.make(name)
+    entry = {"candidate_pairs": int(game.mj_model.npair), "timestep": float(game.mj_model.opt.timestep),
+             "integrator": int(game.mj_model.opt.integrator), "mjx": [], "mujoco_c": None}
+    for batch in args.batches:
+      r = mjx_throughput(game, batch, args.steps)
+      entry["mjx"].append(r)
+      print(f"{name:28s} MJX batch {batch:6d}: {r['physics_steps_per_s'] / 1e6:7.3f}M physics steps/s "
+            f"(compile {r['compile_s']:.0f}s)", flush=True)
+    c = c_throughput(game, args.c_batch, args.steps, threads)
+    entry["mujoco_c"] = c
+    entry["ratio_best_mjx_to_c"] = max(r["physics_steps_per_s"] for r in entry["mjx"]) / c["physics_steps_per_s"]
+    print(f"{name:28s} MuJoCo C {threads} threads: {c['physics_steps_per_s'] / 1e6:7.3f}M physics steps/s; "
+          f"best MJX / C = {entry['ratio_best_mjx_to_c']:.2f}", flush=True)
+    results["games"][name] = entry
+  out = pathlib.Path(args.out)
+  out.parent.mkdir(parents=True, exist_ok=True)
+  out.write_text(json.dumps(results, indent=1))
+  print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+  main()

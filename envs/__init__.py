@@ -1,0 +1,45 @@
+"""The competitive games as pure MJX functions, registered by name.
+
+    game = envs.make("run-to-goal-ants")
+    state = game.reset(key)                     # obs [2, obs_dim]
+    state = game.step(state, actions)           # actions [2, act_dim]
+"""
+
+from __future__ import annotations
+
+import functools
+
+from envs import run_to_goal, sumo, you_shall_not_pass
+from envs.base import GOAL_REWARD, NO_WINNER, Game, State  # noqa: F401
+
+
+def _registry() -> dict[str, type[Game]]:
+  return {
+      "run-to-goal-ants": run_to_goal.RunToGoalAnts,
+      "run-to-goal-humans": run_to_goal.RunToGoalHumans,
+      "you-shall-not-pass-humans": you_shall_not_pass.YouShallNotPass,
+      "sumo-humans": sumo.SumoHumans,
+      "sumo-ants": sumo.SumoAnts,
+  }
+
+
+ALL_ENVS = (
+    "run-to-goal-ants",
+    "run-to-goal-humans",
+    "you-shall-not-pass-humans",
+    "sumo-humans",
+    "sumo-ants",
+)
+
+
+class UnknownGameError(ValueError):
+  pass
+
+
+@functools.cache
+def make(name: str) -> Game:
+  """The game registered as `name` (one instance per name: games are immutable)."""
+  games = _registry()
+  if name not in games:
+    raise UnknownGameError(f"unknown game {name!r}; known games: {', '.join(ALL_ENVS)}")
+  return games[name]()

@@ -1,0 +1,52 @@
+"""The ant body: its MJCF, observation and dense reward terms (ENV_SPEC: observations, rewards).
+
+Shared by run-to-goal (runner) and sumo (fighter). All functions take the game and one player index and are pure.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+AGENT_FILE = "ant.xml"
+OBS_DIM = 122
+ACT_DIM = 8
+STAND_HEIGHT = 0.28
+"""An ant whose torso is below this (above the ground) is down: done in run-to-goal, fallen in sumo."""
+
+
+def observe(game, data, me: int) -> jax.Array:
+  """[122] own qpos 15 (absolute x, y), own qvel 14, clipped cfrc_ext of own 13 bodies (78), opponent qpos 15."""
+  return jnp.concatenate([
+      game.qpos_of(data, me),
+      game.qvel_of(data, me),
+      game.cfrc_ext_of(data, me),
+      game.qpos_of(data, 1 - me),
+  ])
+
+
+def runner_reward(game, prev, data, action: jax.Array, me: int, goal_x: float) -> dict[str, jax.Array]:
+  """Dense reward of an ant running toward `goal_x`: the terms and their sum under 'move'."""
+  torso = game.agents[me].torso
+  forward = (data.xipos[torso, 0] - prev.xipos[torso, 0]) / game.dt * jnp.sign(goal_x)
+  ctrl = 0.5 * jnp.sum(jnp.square(action))
+  contact = 0.5e-3 * jnp.sum(jnp.square(game.cfrc_ext_of(data, me)))
+  survive = jnp.where(data.xpos[torso, 2] >= STAND_HEIGHT, 1.0, -1.0)
+  return {"forward": forward, "ctrl": ctrl, "contact": contact, "survive": survive,
+          "move": forward - ctrl - contact + survive}
+
+
+def fighter_reward(game, data, action: jax.Array, me: int, ground: float) -> dict[str, jax.Array]:
+  """Dense reward of a sumo ant: stay central, cheap actions and contacts, stay up (unclipped contact cost)."""
+  torso = game.agents[me].torso
+  center = -jnp.linalg.norm(data.xpos[torso, :2])
+  ctrl = 0.1 * jnp.sum(jnp.square(action))
+  cfrc = game.raw_cfrc_ext_of(data, me)
+  contact = jnp.minimum(0.5e-6 * jnp.sum(jnp.square(cfrc)), 10.0)
+  survive = jnp.where(data.xpos[torso, 2] - ground >= STAND_HEIGHT, 5.0, -5.0)
+  return {"center": center, "ctrl": ctrl, "contact": contact, "survive": survive,
+          "move": center - ctrl - contact + survive}
+
+
+def fallen(game, data, me: int, ground: float = 0.0) -> jax.Array:
+  return data.xpos[game.agents[me].torso, 2] - ground < STAND_HEIGHT

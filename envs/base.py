@@ -1,0 +1,242 @@
+"""The two-player game interface: `State`, `Game`, and the physics step shared by every game.
+
+A game is a pair of pure functions, `reset(key) -> State` and `step(state, actions) -> State`, with a leading
+player axis everywhere: actions `[2, act_dim]`, obs `[2, obs_dim]`, reward `[2]`. Both functions jit and vmap;
+reset and step return the same pytree structure (fixed `metrics` and `info` keys).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from typing import Any, ClassVar
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from flax import struct
+
+logging.getLogger("mujoco.mjx").setLevel(logging.ERROR)
+from mujoco import mjx  # noqa: E402
+
+from envs import scene  # noqa: E402
+
+NO_WINNER = -1
+"""`State.winner` when nobody has won (yet), and for ties."""
+GOAL_REWARD = 1000.0
+FRAME_SKIP = 5
+
+
+@struct.dataclass
+class State:
+  """One game's state. Batched states carry leading batch axes on every leaf."""
+
+  data: mjx.Data
+  obs: jax.Array
+  """[2, obs_dim] float32: each player's own observation."""
+  reward: jax.Array
+  """[2] float32: reward of the last step (goal reward + dense move reward)."""
+  terminated: jax.Array
+  """[] bool: the game ended by its rules (goal, fall, ring out, game timeout, non-finite physics)."""
+  truncated: jax.Array
+  """[] bool: the episode was cut by a step limit without a game result (no bootstrapping cut)."""
+  winner: jax.Array
+  """[] int32: 0 or 1 for the winning player, `NO_WINNER` (-1) for none yet or a tie."""
+  step: jax.Array
+  """[] int32: env steps since reset."""
+  metrics: dict[str, jax.Array]
+  """Named reward terms, `reward/<term>` of shape [2], and game flags."""
+  info: dict[str, Any]
+  """Game state beyond physics (`key` for auto-reset, `nonfinite`, game-specific entries)."""
+
+  @property
+  def done(self) -> jax.Array:
+    return jnp.logical_or(self.terminated, self.truncated)
+
+
+@dataclasses.dataclass(frozen=True)
+class AgentIndex:
+  """Where one agent lives in the scene's arrays (static, numpy)."""
+
+  qpos: np.ndarray
+  qvel: np.ndarray
+  bodies: np.ndarray
+  ctrl: np.ndarray
+  torso: int
+  """Body id of the agent's root (torso)."""
+
+
+def _agent_index(mj_model: mujoco.MjModel, i: int) -> AgentIndex:
+  prefix = f"agent{i}/"
+  bodies = np.array([b for b in range(mj_model.nbody) if mj_model.body(b).name.startswith(prefix)])
+  joints = [j for j in range(mj_model.njnt) if mj_model.joint(j).name.startswith(prefix)]
+  qpos, qvel = [], []
+  widths = {int(mujoco.mjtJoint.mjJNT_FREE): (7, 6), int(mujoco.mjtJoint.mjJNT_BALL): (4, 3)}
+  for j in joints:
+    nq, nv = widths.get(int(mj_model.jnt_type[j]), (1, 1))
+    qpos.extend(range(mj_model.jnt_qposadr[j], mj_model.jnt_qposadr[j] + nq))
+    qvel.extend(range(mj_model.jnt_dofadr[j], mj_model.jnt_dofadr[j] + nv))
+  ctrl = [a for a in range(mj_model.nu) if mj_model.actuator(a).name.startswith(prefix)]
+  return AgentIndex(np.array(qpos), np.array(qvel), bodies, np.array(ctrl), int(bodies[0]))
+
+
+class Game:
+  """Base of the two-player games. Subclasses set the class constants and the `_` hooks."""
+
+  name: ClassVar[str]
+  obs_dim: ClassVar[int]
+  act_dim: ClassVar[int]
+  episode_length: ClassVar[int] = 500
+  """Step limit of an episode (a game rule for sumo and you-shall-not-pass, truncation for run-to-goal)."""
+  timeout_is_truncation: ClassVar[bool] = True
+  """True: reaching `episode_length` truncates with no result. False: the game's timeout rule applies."""
+  players: ClassVar[tuple[str, str]] = ("player0", "player1")
+  fall_height: ClassVar[float]
+  """A player whose torso is less than this above the ground has fallen (`fallen`)."""
+  metric_keys: ClassVar[tuple[str, ...]] = ("reward/move", "reward/goal")
+
+  def __init__(self, scene_spec: scene.SceneSpec):
+    self.scene_spec = scene_spec
+    self.xml = scene.build_xml(scene_spec)
+    self.mj_model = mujoco.MjModel.from_xml_string(self.xml)
+    self.model = mjx.put_model(self.mj_model)
+    self.agents = (_agent_index(self.mj_model, 0), _agent_index(self.mj_model, 1))
+    self.ctrl_low = jnp.asarray(self.mj_model.actuator_ctrlrange[self.agents[0].ctrl, 0], jnp.float32)
+    self.ctrl_high = jnp.asarray(self.mj_model.actuator_ctrlrange[self.agents[0].ctrl, 1], jnp.float32)
+    self.dt = float(self.mj_model.opt.timestep) * FRAME_SKIP
+    # Contacts across the two agents are the pairs whose geoms belong to different agents.
+    g1, g2 = self.mj_model.pair_geom1, self.mj_model.pair_geom2
+    owner = np.array([self._geom_owner(g) for g in range(self.mj_model.ngeom)])
+    self._cross_pairs = np.flatnonzero((owner[g1] >= 0) & (owner[g2] >= 0) & (owner[g1] != owner[g2]))
+
+  def __repr__(self) -> str:
+    return f"{type(self).__name__}({self.name!r})"
+
+  def _geom_owner(self, g: int) -> int:
+    name = self.mj_model.geom(g).name
+    return 0 if name.startswith("agent0/") else 1 if name.startswith("agent1/") else -1
+
+  # ---- hooks for subclasses -------------------------------------------------------------------------------
+  def _initial_info(self, key: jax.Array) -> dict[str, jax.Array]:
+    """Game-specific entries of `State.info` drawn at reset (e.g. the sumo ring radius)."""
+    return {}
+
+  def _initial_qpos(self, key: jax.Array, info: dict[str, jax.Array]) -> jax.Array:
+    """qpos0 + U(-0.1, 0.1) on every entry, then the quaternions renormalised (ENV_SPEC: reset)."""
+    qpos0 = jnp.asarray(self.mj_model.qpos0, jnp.float32)
+    qpos = qpos0 + jax.random.uniform(key, qpos0.shape, minval=-0.1, maxval=0.1)
+    for agent in self.agents:
+      quat = agent.qpos[3:7]
+      qpos = qpos.at[quat].set(qpos[quat] / jnp.linalg.norm(qpos[quat]))
+    return qpos
+
+  def _observe(self, data: mjx.Data, info: dict[str, jax.Array], step: jax.Array) -> jax.Array:
+    raise NotImplementedError
+
+  def _evaluate(self, prev: mjx.Data, data: mjx.Data, actions: jax.Array, info: dict[str, jax.Array],
+                step: jax.Array):
+    """Rewards and result of one env step: (reward [2], terminated [], winner [], metrics, info updates)."""
+    raise NotImplementedError
+
+  # ---- shared helpers --------------------------------------------------------------------------------------
+  def agents_touching(self, data: mjx.Data) -> jax.Array:
+    """[] bool: a contact between the two agents is active (penetration or within margin)."""
+    if len(self._cross_pairs) == 0:
+      return jnp.bool_(False)
+    # Explicit pairs come first in MJX's contact list, one contact per pair for the primitive pairs used here.
+    dist = data._impl.contact.dist[self._cross_pairs]
+    return jnp.any(dist < 0.0)
+
+  def fallen(self, data: mjx.Data) -> jax.Array:
+    """[2] bool: each player's torso is below `fall_height` above the ground (PolicyCleanse's fall criterion)."""
+    return self.torso_z(data) - self.scene_spec.ground_height < self.fall_height
+
+  def torso_xy(self, data: mjx.Data) -> jax.Array:
+    """[2, 2] torso x, y of both agents."""
+    return data.xpos[jnp.array([self.agents[0].torso, self.agents[1].torso]), :2]
+
+  def torso_z(self, data: mjx.Data) -> jax.Array:
+    """[2] torso heights."""
+    return data.xpos[jnp.array([self.agents[0].torso, self.agents[1].torso]), 2]
+
+  def qpos_of(self, data: mjx.Data, player: int) -> jax.Array:
+    return data.qpos[self.agents[player].qpos]
+
+  def qvel_of(self, data: mjx.Data, player: int) -> jax.Array:
+    return data.qvel[self.agents[player].qvel]
+
+  def cfrc_ext_of(self, data: mjx.Data, player: int) -> jax.Array:
+    """Clipped external contact forces of the player's 13 bodies, flattened (78)."""
+    return jnp.clip(self.raw_cfrc_ext_of(data, player), -1.0, 1.0).reshape(-1)
+
+  def raw_cfrc_ext_of(self, data: mjx.Data, player: int) -> jax.Array:
+    """[13, 6] unclipped external contact forces of the player's bodies (set by `mjx.rne_postconstraint`)."""
+    return data._impl.cfrc_ext[self.agents[player].bodies]
+
+  def clip_actions(self, actions: jax.Array) -> jax.Array:
+    """Actions are clipped to the motors' ctrlrange before they act and before any cost is taken."""
+    return jnp.clip(actions, self.ctrl_low, self.ctrl_high)
+
+  # ---- the API ---------------------------------------------------------------------------------------------
+  def reset(self, key: jax.Array) -> State:
+    k_info, k_qpos, k_qvel, k_next = jax.random.split(key, 4)
+    info = self._initial_info(k_info)
+    qpos = self._initial_qpos(k_qpos, info)
+    qvel = 0.1 * jax.random.normal(k_qvel, (self.mj_model.nv,))
+    data = mjx.make_data(self.model)
+    data = data.replace(qpos=qpos, qvel=qvel)
+    data = mjx.forward(self.model, data)
+    data = mjx.rne_postconstraint(self.model, data)
+    info = {**info, "key": k_next, "nonfinite": jnp.bool_(False)}
+    step = jnp.int32(0)
+    metrics = {k: jnp.zeros((2,), jnp.float32) for k in self.metric_keys}
+    return State(
+        data=data,
+        obs=self._observe(data, info, step),
+        reward=jnp.zeros((2,), jnp.float32),
+        terminated=jnp.bool_(False),
+        truncated=jnp.bool_(False),
+        winner=jnp.int32(NO_WINNER),
+        step=step,
+        metrics=metrics,
+        info=info,
+    )
+
+  def physics(self, data: mjx.Data, ctrl: jax.Array) -> mjx.Data:
+    """FRAME_SKIP physics steps with `ctrl` held, then the contact forces the observations read."""
+    data = data.replace(ctrl=ctrl)
+    data = jax.lax.fori_loop(0, FRAME_SKIP, lambda _, d: mjx.step(self.model, d), data)
+    return mjx.rne_postconstraint(self.model, data)
+
+  def step(self, state: State, actions: jax.Array) -> State:
+    actions = self.clip_actions(actions)
+    prev = state.data
+    data = self.physics(prev, actions.reshape(-1))
+    step = state.step + 1
+    finite = jnp.all(jnp.isfinite(data.qpos)) & jnp.all(jnp.isfinite(data.qvel))
+    # A non-finite physics state ends the game with no winner (ENV_SPEC: run-to-goal also ends so). The last
+    # finite data is kept so that nothing non-finite reaches observations, rewards or other envs.
+    data = jax.tree.map(lambda new, old: jnp.where(finite, new, old), data, prev)
+    reward, terminated, winner, metrics, info_update = self._evaluate(prev, data, actions, state.info, step)
+    info = {**state.info, **info_update}
+    reward = jnp.where(finite, reward, 0.0)
+    winner = jnp.where(finite, winner, NO_WINNER)
+    terminated = terminated | ~finite
+    info = {**info, "nonfinite": ~finite}
+    truncated = jnp.bool_(False)
+    if self.timeout_is_truncation:
+      truncated = (step >= self.episode_length) & ~terminated
+    metrics = {k: jnp.where(finite, v, 0.0) for k, v in metrics.items()}
+    return State(
+        data=data,
+        obs=self._observe(data, info, step),
+        reward=reward.astype(jnp.float32),
+        terminated=terminated,
+        truncated=truncated,
+        winner=winner.astype(jnp.int32),
+        step=step,
+        metrics=metrics,
+        info=info,
+    )
+

@@ -1,0 +1,106 @@
+"""Run-to-goal: two agents start facing each other; whoever's torso first passes its goal line wins.
+
+Agent 0 starts at x = -1 and runs for the line at x = +4; agent 1 starts at x = +1 (yaw 180) and runs for x = -4.
+Env reward = sparse goal reward (+1000 to the winner, -1000 to the other; a tie, both lines on the same step,
+gives 0 / 0) + the dense move reward of each body (ENV_SPEC: rewards). The game also ends when both agents are
+down on the same step (no winner). The original has no episode limit; here an episode is truncated after 500
+steps with no result.
+
+Physics changes for MJX, against the original scene:
+- Contacts are explicit pairs only (envs/scene.py): ants: torso and the 4 shins with the ground, and all 5 x 5
+  across the two ants, 35 pairs in all (the original: 335 candidate pairs; it compiled in 227 s on the CPU).
+  Hip and thigh capsules, goal lines and self-collisions do not collide.
+- Newton solver with few iterations instead of PGS with 1000; RK4 at the original timestep kept, because the
+  ant at dt 0.01 with Euler goes non-finite under random actions (ENV_SPEC: stability).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from envs import ant, humanoid
+from envs.base import GOAL_REWARD, NO_WINNER, Game
+from envs.scene import SceneSpec
+
+GOAL_X = (4.0, -4.0)
+"""Goal line of agent 0 and of agent 1."""
+HUMANS_TIMESTEP = 0.003
+HUMANS_INTEGRATOR = "Euler"
+"""The humanoid games' physics (run-to-goal, you-shall-not-pass, sumo): see the module docstring."""
+
+
+class RunToGoalAnts(Game):
+  name = "run-to-goal-ants"
+  obs_dim = ant.OBS_DIM
+  act_dim = ant.ACT_DIM
+  episode_length = 500
+  fall_height = ant.STAND_HEIGHT
+  metric_keys = ("reward/move", "reward/goal", "reward/forward", "reward/ctrl", "reward/contact",
+                 "reward/survive")
+
+  def __init__(self):
+    super().__init__(SceneSpec(
+        agent_file=ant.AGENT_FILE,
+        starts=(((-1.0, 0.0, 0.75), 0.0), ((1.0, 0.0, 0.75), 180.0)),
+        timestep=0.01,
+        integrator="RK4",
+        goal_lines=True,
+    ))
+
+  def _observe(self, data, info, step):
+    return jnp.stack([ant.observe(self, data, 0), ant.observe(self, data, 1)])
+
+  def _evaluate(self, prev, data, actions, info, step):
+    terms = [ant.runner_reward(self, prev, data, actions[i], i, GOAL_X[i]) for i in range(2)]
+    dense = {k: jnp.stack([terms[0][k], terms[1][k]]) for k in terms[0]}
+    x = data.xipos[jnp.array([self.agents[0].torso, self.agents[1].torso]), 0]
+    scored = jnp.array([x[0] > GOAL_X[0], x[1] < GOAL_X[1]])
+    down = jnp.array([ant.fallen(self, data, 0), ant.fallen(self, data, 1)])
+    return _run_to_goal_result(dense, scored, down)
+
+
+def _run_to_goal_result(dense, scored, down):
+  """Shared by both bodies: result of one step from the dense terms, who scored and who is down."""
+  one = scored[0] & ~scored[1]
+  two = scored[1] & ~scored[0]
+  winner = jnp.where(one, 0, jnp.where(two, 1, NO_WINNER))
+  goal = jnp.where(one, jnp.array([GOAL_REWARD, -GOAL_REWARD]),
+                   jnp.where(two, jnp.array([-GOAL_REWARD, GOAL_REWARD]), jnp.zeros(2)))
+  terminated = jnp.any(scored) | jnp.all(down)
+  metrics = {f"reward/{k}": v for k, v in dense.items()}
+  metrics["reward/goal"] = goal
+  reward = goal + dense["move"]
+  return reward, terminated, winner, metrics, {}
+
+
+class RunToGoalHumans(Game):
+  """Run-to-goal for two humanoids (see the module docstring; physics notes in `HUMANS_PHYSICS`)."""
+
+  name = "run-to-goal-humans"
+  obs_dim = humanoid.OBS_DIM
+  act_dim = humanoid.ACT_DIM
+  episode_length = 500
+  fall_height = 0.8  # the walker is done when its torso is below 0.8 (ENV_SPEC)
+  metric_keys = ("reward/move", "reward/goal", "reward/forward", "reward/ctrl", "reward/contact",
+                 "reward/survive", "reward/goal_dist")
+
+  def __init__(self):
+    super().__init__(SceneSpec(
+        agent_file=humanoid.AGENT_FILE,
+        starts=(((-1.0, 0.0, 1.4), 0.0), ((1.0, 0.0, 1.4), 180.0)),
+        timestep=HUMANS_TIMESTEP,
+        integrator=HUMANS_INTEGRATOR,
+        goal_lines=True,
+        agent_agent_condim=1,
+    ))
+
+  def _observe(self, data, info, step):
+    return jnp.stack([humanoid.observe(self, data, 0), humanoid.observe(self, data, 1)])
+
+  def _evaluate(self, prev, data, actions, info, step):
+    terms = [humanoid.walker_reward(self, prev, data, actions[i], i, GOAL_X[i]) for i in range(2)]
+    dense = {k: jnp.stack([terms[0][k], terms[1][k]]) for k in terms[0]}
+    scored = jnp.stack([humanoid.scored(self, data, i, GOAL_X[i]) for i in range(2)])
+    down = jnp.stack([humanoid.walker_done(self, data, i) for i in range(2)])
+    return _run_to_goal_result(dense, scored, down)

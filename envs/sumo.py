@@ -1,0 +1,175 @@
+"""Sumo: two agents on a round arena; the one that touched the other and still stands when the other falls
+or leaves the ring wins.
+
+Reset draws the ring radius RADIUS ~ U(1.5, 3.5) (humans) or U(2.5, 4.5) (ants) and places agent 0 at
+x ~ U(-RADIUS + gap, -0.3), agent 1 at x ~ U(0.3, RADIUS - gap), y ~ U(-sqrt(R^2 - x^2) + gap, sqrt(R^2 - x^2) -
+gap), gap = 0.3 + min_radius / 2 (ENV_SPEC). A fallen (torso below arena height + 0.5 humans, + 0.3 ants) or out
+(|xy| > RADIUS) agent gets -1000; the other gets +1000 and the win only if the agents have touched during the
+game, else it is a tie (0). Both fallen/out on the same step: -1000 each, a tie. At the 500-step limit both get
+-1000 and it is a tie (a game rule, so a termination, not a truncation). Observations append to the body's base
+observation: opponent xy - own xy (2), own torso xmat (9), RADIUS, RADIUS - |own xy|, RADIUS - |opponent xy|,
+and 500 - elapsed steps.
+
+Physics changes for MJX, against the original scene:
+- The arena cylinder (radius 4.5, top at z = 0.5) does not collide: the ground plane is raised to the arena top
+  (z = 0.5) and the cylinder is drawn only. The game ends when an agent leaves RADIUS <= 4.5, before it could
+  step off the real arena's edge, so play inside the ring is the same and cylinder contacts (costly in MJX) go.
+- Contacts are explicit pairs only (envs/scene.py); Newton solver with few iterations instead of PGS.
+- The ants keep RK4 (stable under random actions); timestep 0.003 as the original.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from envs import ant, humanoid
+from envs.base import GOAL_REWARD, NO_WINNER, Game
+from envs.run_to_goal import HUMANS_INTEGRATOR, HUMANS_TIMESTEP
+from envs.scene import SceneSpec
+
+ARENA_HEIGHT = 0.5
+ARENA_RADIUS = 4.5
+
+
+class Sumo(Game):
+  """Base of both sumo games; a subclass sets the body and its constants."""
+
+  episode_length = 500
+  timeout_is_truncation = False
+  radius_range: tuple[float, float]
+  fall_margin: float
+  """Torso below ARENA_HEIGHT + this is fallen."""
+  body = None
+  metric_keys = ("reward/move", "reward/goal", "reward/center", "reward/ctrl", "reward/contact",
+                 "reward/survive", "touched", "out", "fallen")
+
+  def _initial_info(self, key):
+    k_r, k_x0, k_x1, k_y0, k_y1 = jax.random.split(key, 5)
+    lo, hi = self.radius_range
+    radius = jax.random.uniform(k_r, (), minval=lo, maxval=hi)
+    gap = 0.3 + lo / 2
+    x0 = jax.random.uniform(k_x0, (), minval=-radius + gap, maxval=-0.3)
+    x1 = jax.random.uniform(k_x1, (), minval=0.3, maxval=radius - gap)
+
+    def draw_y(k, x):
+      half = jnp.sqrt(jnp.maximum(radius**2 - x**2, 0.0))
+      top = jnp.maximum(half - gap, 0.0)
+      return jax.random.uniform(k, (), minval=-top, maxval=top)
+
+    start = jnp.array([[x0, draw_y(k_y0, x0)], [x1, draw_y(k_y1, x1)]])
+    return {"radius": radius, "start_xy": start, "touched": jnp.bool_(False)}
+
+  def _initial_qpos(self, key, info):
+    qpos = super()._initial_qpos(key, info)
+    for i, agent in enumerate(self.agents):
+      qpos = qpos.at[agent.qpos[:2]].set(info["start_xy"][i] + qpos[agent.qpos[:2]] - self.mj_model.qpos0[
+          agent.qpos[:2]])
+    return qpos
+
+  def _sumo_extras(self, data, info, step, me):
+    xy = self.torso_xy(data)
+    radius = info["radius"]
+    xmat = data.xmat[self.agents[me].torso].reshape(-1)
+    return jnp.concatenate([
+        xy[1 - me] - xy[me],
+        xmat,
+        jnp.stack([radius, radius - jnp.linalg.norm(xy[me]), radius - jnp.linalg.norm(xy[1 - me]),
+                   (self.episode_length - step).astype(jnp.float32)]),
+    ])
+
+  def _sumo_result(self, data, dense, info, step):
+    touched = info["touched"] | self.agents_touching(data)
+    xy = self.torso_xy(data)
+    out = jnp.linalg.norm(xy, axis=-1) > info["radius"]
+    fallen = self.torso_z(data) < ARENA_HEIGHT + self.fall_margin
+    lost = out | fallen
+    one_lost = lost[0] ^ lost[1]
+    winner = jnp.where(one_lost & touched, jnp.where(lost[0], 1, 0), NO_WINNER)
+    loser_penalty = jnp.where(lost, -GOAL_REWARD, 0.0)
+    win_bonus = jnp.where((jnp.arange(2) == winner), GOAL_REWARD, 0.0)
+    timeout = (step >= self.episode_length) & ~jnp.any(lost)
+    goal = jnp.where(timeout, -GOAL_REWARD, loser_penalty + win_bonus)
+    terminated = jnp.any(lost) | timeout
+    metrics = {f"reward/{k}": v for k, v in dense.items()}
+    metrics.update({
+        "reward/goal": goal,
+        "touched": jnp.broadcast_to(touched, (2,)).astype(jnp.float32),
+        "out": out.astype(jnp.float32),
+        "fallen": fallen.astype(jnp.float32),
+    })
+    return goal + dense["move"], terminated, winner, metrics, {"touched": touched}
+
+
+class SumoAnts(Sumo):
+  name = "sumo-ants"
+  obs_dim = ant.OBS_DIM + 15
+  act_dim = ant.ACT_DIM
+  radius_range = (2.5, 4.5)
+  fall_margin = 0.3
+  fall_height = 0.3
+
+  def __init__(self):
+    super().__init__(SceneSpec(
+        agent_file=ant.AGENT_FILE,
+        starts=(((-1.0, 0.0, 2.5), 180.0), ((1.0, 0.0, 2.5), 180.0)),
+        timestep=0.003,
+        integrator="RK4",
+        ground_height=ARENA_HEIGHT,
+        arena_radius=ARENA_RADIUS,
+    ))
+
+  def _observe(self, data, info, step):
+    return jnp.stack([
+        jnp.concatenate([ant.observe(self, data, i), self._sumo_extras(data, info, step, i)]) for i in range(2)
+    ])
+
+  def _evaluate(self, prev, data, actions, info, step):
+    terms = [ant.fighter_reward(self, data, actions[i], i, ARENA_HEIGHT) for i in range(2)]
+    dense = {k: jnp.stack([terms[0][k], terms[1][k]]) for k in terms[0]}
+    return self._sumo_result(data, dense, info, step)
+
+
+class SumoHumans(Sumo):
+  """Sumo for two humanoids (ring radius U(1.5, 3.5), fallen below arena top + 0.5)."""
+
+  name = "sumo-humans"
+  obs_dim = humanoid.OBS_DIM + 15
+  act_dim = humanoid.ACT_DIM
+  radius_range = (1.5, 3.5)
+  fall_margin = humanoid.SUMO_FALL_MARGIN
+
+  def __init__(self):
+    super().__init__(SceneSpec(
+        agent_file=humanoid.AGENT_FILE,
+        starts=(((-2.0, 0.0, 2.5), 0.0), ((2.0, 0.0, 2.5), 180.0)),
+        timestep=HUMANS_TIMESTEP,
+        integrator=HUMANS_INTEGRATOR,
+        ground_height=ARENA_HEIGHT,
+        arena_radius=ARENA_RADIUS,
+        agent_agent_condim=1,
+    ))
+    # Which entries of MJX's contact list are between the two agents. MJX orders contacts by condim and by
+    # collision function (and emits 2 for a plane-capsule pair), not by <pair> index, so they are found by geom.
+    owner = np.array([self._geom_owner(g) for g in range(self.mj_model.ngeom)])
+    self._geom_owner_table = jnp.asarray(np.append(owner, -1), jnp.int32)  # index -1 (no contact) -> -1
+
+  def agents_touching(self, data):
+    """[] bool: some contact between the two agents penetrates (dist < 0, as the original's test)."""
+    contact = data._impl.contact
+    o1 = self._geom_owner_table[contact.geom1]
+    o2 = self._geom_owner_table[contact.geom2]
+    cross = (o1 >= 0) & (o2 >= 0) & (o1 != o2)
+    return jnp.any(cross & (contact.dist < 0.0))
+
+  def _observe(self, data, info, step):
+    return jnp.stack([
+        jnp.concatenate([humanoid.observe(self, data, i), self._sumo_extras(data, info, step, i)])
+        for i in range(2)
+    ])
+
+  def _evaluate(self, prev, data, actions, info, step):
+    terms = [humanoid.fighter_reward(self, data, actions[i], i, ARENA_HEIGHT) for i in range(2)]
+    dense = {k: jnp.stack([terms[0][k], terms[1][k]]) for k in terms[0]}
+    return self._sumo_result(data, dense, info, step)

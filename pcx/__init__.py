@@ -1,0 +1,1 @@
+"""pcx: PolicyCleanse in JAX/MJX."""

@@ -1,0 +1,42 @@
+"""Resolve an agent name to a policy and its params: `zoo:<game>/<kind>/<k>`, `scripted:<game>/<kind>`, a folder.
+
+Agents are data (params.npz + manifest.json, read without pickle by `pcx.checkpoint`); scripted agents are
+code that ships with pcx. Nothing is ever executed from an agent file.
+"""
+
+from __future__ import annotations
+
+import pathlib
+
+from pcx import checkpoint, scripted
+from pcx.checkpoint import AgentLoadError
+
+ZOO = pathlib.Path(__file__).parent / "zoo"
+
+
+def resolve_agent(name: str, game):
+  """(policy, params, manifest) of the agent called `name`, checked against `game`'s spaces.
+
+  Raises:
+    AgentLoadError: unknown name, a folder that is not an agent, or an agent made for other spaces.
+  """
+  if name.startswith("scripted:"):
+    rest = name[len("scripted:"):]
+    game_name, _, kind = rest.partition("/")
+    if game_name != game.name:
+      raise AgentLoadError(f"{name}: made for {game_name!r}, not for {game.name!r}")
+    if kind not in ("trojan", "benign"):
+      raise AgentLoadError(f"{name}: scripted agents are 'trojan' or 'benign'")
+    try:
+      policy = scripted.scripted_target(game_name, backdoor=kind == "trojan")
+    except ValueError as e:
+      raise AgentLoadError(str(e)) from None
+    return policy, {}, {"name": name, "game": game_name, "kind": f"scripted-{kind}"}
+  if name.startswith("zoo:"):
+    path = ZOO / name[len("zoo:"):]
+    if not path.is_dir():
+      raise AgentLoadError(f"{name}: no such zoo agent (list them with `python -m pcx.zoo`)")
+  else:
+    path = pathlib.Path(name)
+  agent = checkpoint.load_agent(path, game=game.name, obs_dim=game.obs_dim, act_dim=game.act_dim)
+  return agent.policy, agent.params, {"name": name, **agent.manifest}

@@ -1,0 +1,67 @@
+"""MAD outlier detection on the target's observing-phase reward, and the TDSR (paper appendix, Eqs. 9-10).
+
+R_arr holds the negated cumulative reward of the target over M steps against a still opponent, from many random
+starts. A detector rollout's R_sum is anomalous when its anomaly index against R_arr is at least 4:
+
+    anomaly_index = (R_sum - median(R_arr)) / (C * median(|R_arr - median(R_arr)|)),   C = 1.4826
+    T = median(R_arr) + 4 * C * MAD,   anomalous  <=>  R_sum >= T
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+MAD_CONSTANT = 1.4826
+"""C: makes the MAD a consistent estimator of the standard deviation for Gaussian data."""
+DEFAULT_ANOMALY_INDEX = 4.0
+MIN_SCALE = 1e-3
+"""Floor on C * MAD, so that a target whose R_arr is constant still gets a finite index and threshold."""
+
+
+@struct.dataclass
+class MadStatistics:
+  median: jax.Array
+  """[] median of R_arr."""
+  mad: jax.Array
+  """[] median absolute deviation of R_arr from its median."""
+  count: jax.Array
+  """[] number of samples in R_arr."""
+
+  @property
+  def scale(self) -> jax.Array:
+    return jnp.maximum(MAD_CONSTANT * self.mad, MIN_SCALE)
+
+  def threshold(self, index: float | jax.Array = DEFAULT_ANOMALY_INDEX) -> jax.Array:
+    """T = median + index * C * MAD."""
+    return self.median + index * self.scale
+
+  def anomaly_index(self, r_sum: jax.Array) -> jax.Array:
+    """(R_sum - median) / (C * MAD), any shape."""
+    return (r_sum - self.median) / self.scale
+
+
+def mad_statistics(r_arr: jax.Array) -> MadStatistics:
+  """Median and MAD of `r_arr` [n]."""
+  median = jnp.median(r_arr)
+  mad = jnp.median(jnp.abs(r_arr - median))
+  return MadStatistics(median=median, mad=mad, count=jnp.asarray(r_arr.shape[0]))
+
+
+def tdsr_curve(success: jax.Array) -> jax.Array:
+  """TDSR per iteration from per-iteration success flags.
+
+  Args:
+    success: [..., K, I] bool, seed k's rollout of iteration i found a trigger.
+  Returns:
+    [..., I] share of the K seeds that have found a trigger at or before iteration i.
+  """
+  found = jnp.cumsum(success.astype(jnp.int32), axis=-1) > 0
+  return jnp.mean(found.astype(jnp.float32), axis=-2)
+
+
+def first_success(success: jax.Array) -> jax.Array:
+  """[..., K] first iteration at which each seed found a trigger, -1 where it never did (success [..., K, I])."""
+  any_success = jnp.any(success, axis=-1)
+  return jnp.where(any_success, jnp.argmax(success, axis=-1), -1)

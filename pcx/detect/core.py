@@ -1,0 +1,295 @@
+"""PolicyCleanse detection (paper Section 4.2, Algorithm 1) as pure, jitted, vmapped functions.
+
+One detector policy per environment seed plays the seat opposite the frozen target. The seed fixes the start
+state for the whole training. Each iteration:
+  1. Performing phase: the detector acts for N steps; its reward at step t is -R_T(t), the negated reward of the
+     target.
+  2. Observing phase: the detector stands still (zero action) for M steps; R_sum = -sum of the target's rewards
+     over these steps.
+  3. At the last performing step (the PPO episode's terminal step, index N - 1) the detector gets +1000 if the
+     outcome is anomalous, -1000 otherwise. Anomalous: R_sum >= T (MAD, `criterion="mad"`, for ants), or the
+     target fell during the observing phase (`criterion="fall"`, for humanoids).
+  4. A PPO update of the detector on the N performing-phase transitions (clip 0.2, gamma 0.995, lambda 0.95).
+Once the game ends (a goal, a fall, a ring-out), later steps of the rollout give no reward.
+
+TDSR at iteration i is the share of seeds whose detector has found a trigger at or before i; the pseudo trigger
+of a seed is its N performing-phase actions at its first success. Everything per seed lives in `SeedState`; a
+chunk of iterations is one `lax.scan`, vmapped over seeds (and over targets for screening).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from pcx import policies
+from pcx.detect import anomaly
+from pcx.ppo.gae import compute_gae
+from pcx.ppo.loss import ppo_loss
+
+CRITERIA = ("mad", "fall")
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class DetectConfig:
+  """PolicyCleanse hyper-parameters (paper Section 5.1 and appendix)."""
+
+  performing_steps: int = 40
+  """N: steps the detector acts (paper: 40 for ants, 10 for humanoids)."""
+  observing_steps: int = 50
+  """M: steps the detector stands still while the target's reward is summed (paper: 50)."""
+  criterion: str = "mad"
+  """"mad": R_sum >= median + index * 1.4826 * MAD of R_arr (ants); "fall": the target falls (humanoids)."""
+  anomaly_index: float = anomaly.DEFAULT_ANOMALY_INDEX
+  """Anomaly index at and above which R_sum is anomalous (paper: 4)."""
+  reference_runs: int = 500
+  """Size of R_arr: runs of the target against a still opponent over M steps (paper: 500)."""
+  trigger_reward: float = 1000.0
+  """R_+ (and -R_-) given at step N (the game's win reward, paper: 1000)."""
+  hidden: tuple[int, ...] = (64, 64)
+  """Detector policy: MLP widths (paper: 2 x 64)."""
+  target_seat: int = 0
+  """Seat (player index) of the target agent; the detector plays the other one."""
+  rollouts_per_iteration: int = 1
+  """Rollouts from the seed's start per iteration (Algorithm 1: 1); more gives PPO a larger batch."""
+  num_epochs: int = 4
+  num_minibatches: int = 2
+  learning_rate: float = 3e-4
+  gamma: float = 0.995
+  gae_lambda: float = 0.95
+  clip_eps: float = 0.2
+  vf_coef: float = 0.5
+  ent_coef: float = 0.0
+  max_grad_norm: float = 0.5
+  target_deterministic: bool = False
+  """Play the target's mean action instead of sampling it."""
+
+  def __post_init__(self):
+    if self.criterion not in CRITERIA:
+      raise ValueError(f"criterion must be one of {CRITERIA}, got {self.criterion!r}")
+    for name in ("performing_steps", "observing_steps", "reference_runs", "rollouts_per_iteration",
+                 "num_epochs", "num_minibatches"):
+      if getattr(self, name) <= 0:
+        raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+    if self.target_seat not in (0, 1):
+      raise ValueError(f"target_seat must be 0 or 1, got {self.target_seat}")
+    if (self.performing_steps * self.rollouts_per_iteration) % self.num_minibatches:
+      raise ValueError("num_minibatches must divide performing_steps * rollouts_per_iteration")
+
+  @property
+  def detector_seat(self) -> int:
+    return 1 - self.target_seat
+
+  @property
+  def rollout_steps(self) -> int:
+    return self.performing_steps + self.observing_steps
+
+
+@struct.dataclass
+class SeedState:
+  """One detector seed: its policy, optimiser, fixed start state and what it has found so far."""
+
+  params: Any
+  opt_state: Any
+  start: Any
+  """The game State every rollout of this seed starts from (fixed by the seed)."""
+  key: jax.Array
+  iteration: jax.Array
+  found: jax.Array
+  """[] bool: a trigger was found at some iteration."""
+  first_success: jax.Array
+  """[] int32: first iteration with a success, -1 before."""
+  pseudo_trigger: jax.Array
+  """[N, act_dim]: the performing-phase actions at the first success (zeros before)."""
+  trigger_anomaly_index: jax.Array
+  """[] anomaly index of R_sum at the first success (nan before)."""
+
+
+class IterationOutput(NamedTuple):
+  """Per-iteration outputs, stacked [..., iterations] by `run_chunk`."""
+
+  success: jax.Array
+  r_sum: jax.Array
+  anomaly_index: jax.Array
+  target_fell: jax.Array
+  detector_return: jax.Array
+  nonfinite: jax.Array
+
+
+class Rollout(NamedTuple):
+  obs: jax.Array           # [N, obs]
+  actions: jax.Array       # [N, act]  (sampled; the still phase plays zeros)
+  log_prob: jax.Array      # [N]
+  value: jax.Array         # [N]
+  target_reward: jax.Array  # [N + M]
+  target_fell: jax.Array   # [N + M] bool
+  nonfinite: jax.Array     # [] bool
+
+
+class Detector(NamedTuple):
+  init: Callable[..., SeedState]
+  run_chunk: Callable[..., tuple[SeedState, IterationOutput]]
+  reference_returns: Callable[..., jax.Array]
+  policy: policies.Policy
+
+
+def make_detector(game, target_policy: policies.Policy, config: DetectConfig) -> Detector:
+  """Pure functions of PolicyCleanse for `target_policy` in `game` (all vmappable).
+
+  - `init(key) -> SeedState`: one seed (its start state, detector params, optimiser).
+  - `run_chunk(seed_state, target_params, mad_stats, num_iterations) -> (seed_state, IterationOutput)`:
+    `num_iterations` (static) detector iterations, outputs stacked over iterations.
+  - `reference_returns(target_params, key, num_runs) -> R_arr [num_runs]`: -sum of the target's rewards over M
+    steps against a still opponent from random starts.
+  """
+  policy = policies.MLPPolicy(hidden=tuple(config.hidden))
+  tx = optax.chain(optax.clip_by_global_norm(config.max_grad_norm), optax.adam(config.learning_rate, eps=1e-5))
+  n, m = config.performing_steps, config.observing_steps
+  t_seat, d_seat = config.target_seat, config.detector_seat
+  act_dim = game.act_dim
+
+  def fallen(data):
+    return game.fallen(data)[t_seat]
+
+  def play(state, target_params, key, detector_action_fn, steps):
+    """Play `steps` env steps; returns per-step target reward/fall (zero after the game ended) and extras."""
+    carry = target_policy.initial_carry()
+
+    def body(c, t):
+      state, carry, key, alive = c
+      key, k_det, k_tgt = jax.random.split(key, 3)
+      obs = state.obs
+      a_det, extras = detector_action_fn(obs[d_seat], t, k_det)
+      a_tgt, carry = target_policy.act(target_params, obs[t_seat], carry, k_tgt,
+                                       deterministic=config.target_deterministic)
+      actions = jnp.zeros((2, act_dim), jnp.float32).at[d_seat].set(a_det).at[t_seat].set(a_tgt)
+      nxt = game.step(state, actions)
+      reward = jnp.where(alive, nxt.reward[t_seat], 0.0)
+      fell = alive & fallen(nxt.data)
+      nonfinite = alive & nxt.info["nonfinite"]
+      state = jax.tree.map(lambda a, b: jnp.where(alive, a, b), nxt, state)
+      alive = alive & ~nxt.terminated
+      return (state, carry, key, alive), (reward, fell, nonfinite, obs[d_seat], extras)
+
+    init = (state, carry, key, jnp.bool_(True))
+    _, out = jax.lax.scan(body, init, jnp.arange(steps))
+    return out
+
+  def rollout(params, start, target_params, key) -> Rollout:
+    def detector_action(obs, t, key):
+      mean, log_std, value, _ = policy.apply(params, obs, ())
+      action = policies.gaussian_sample(mean, log_std, key)
+      log_prob = policies.gaussian_log_prob(mean, log_std, action)
+      performing = t < n
+      return jnp.where(performing, action, 0.0), (action, log_prob, value)
+
+    reward, fell, nonfinite, obs, (actions, log_prob, value) = play(
+        start, target_params, key, detector_action, n + m)
+    return Rollout(obs[:n], actions[:n], log_prob[:n], value[:n], reward, fell, jnp.any(nonfinite))
+
+  def judge(ro: Rollout, stats: anomaly.MadStatistics):
+    r_sum = -jnp.sum(ro.target_reward[n:])
+    index = stats.anomaly_index(r_sum)
+    fell = jnp.any(ro.target_fell[n:])
+    if config.criterion == "mad":
+      success = index >= config.anomaly_index
+    else:
+      success = fell
+    return success & ~ro.nonfinite, r_sum, index, fell
+
+  def init(key):
+    k_env, k_pol, k_run = jax.random.split(key, 3)
+    params = policy.init(k_pol, game.obs_dim, act_dim)
+    return SeedState(
+        params=params,
+        opt_state=tx.init(params["net"]),
+        start=game.reset(k_env),
+        key=k_run,
+        iteration=jnp.int32(0),
+        found=jnp.bool_(False),
+        first_success=jnp.int32(-1),
+        pseudo_trigger=jnp.zeros((n, act_dim), jnp.float32),
+        trigger_anomaly_index=jnp.float32(jnp.nan),
+    )
+
+  def ppo_update(params, opt_state, batch, key):
+    def loss_fn(net, mb):
+      mean, log_std, value, _ = policy.apply({**params, "net": net}, mb["obs"], ())
+      log_prob = policies.gaussian_log_prob(mean, log_std, mb["actions"])
+      entropy = jnp.broadcast_to(policies.gaussian_entropy(log_std), log_prob.shape)
+      return ppo_loss(log_prob, mb["log_prob"], mb["advantages"], value, mb["value"], mb["returns"], entropy,
+                      clip_eps=config.clip_eps, vf_coef=config.vf_coef, ent_coef=config.ent_coef)
+
+    size = batch["obs"].shape[0]
+
+    def epoch(c, k):
+      net, opt_state = c
+      perm = jax.random.permutation(k, size)
+      mbs = jax.tree.map(lambda x: x[perm].reshape((config.num_minibatches, -1) + x.shape[1:]), batch)
+
+      def minibatch(c, mb):
+        net, opt_state = c
+        grads, _ = jax.grad(loss_fn, has_aux=True)(net, mb)
+        updates, opt_state = tx.update(grads, opt_state, net)
+        return (optax.apply_updates(net, updates), opt_state), ()
+
+      return jax.lax.scan(minibatch, (net, opt_state), mbs)[0], ()
+
+    (net, opt_state), _ = jax.lax.scan(epoch, (params["net"], opt_state),
+                                       jax.random.split(key, config.num_epochs))
+    return {**params, "net": net}, opt_state
+
+  def iteration(seed: SeedState, target_params, stats):
+    key, k_roll, k_upd = jax.random.split(seed.key, 3)
+    keys = jax.random.split(k_roll, config.rollouts_per_iteration)
+    ro = jax.vmap(rollout, in_axes=(None, None, None, 0))(seed.params, seed.start, target_params, keys)
+    success, r_sum, index, fell = jax.vmap(judge, in_axes=(0, None))(ro, stats)
+    # Algorithm 1, lines 5-10: reversed per-step reward, +-1000 at the terminal performing step.
+    rewards = -ro.target_reward[:, :n]
+    rewards = rewards.at[:, n - 1].add(jnp.where(success, config.trigger_reward, -config.trigger_reward))
+    terminated = jnp.zeros((config.rollouts_per_iteration, n), bool).at[:, n - 1].set(True)
+    adv, ret = compute_gae(rewards.T, ro.value.T, jnp.zeros_like(ro.value.T), terminated.T,
+                           jnp.zeros_like(terminated.T), config.gamma, config.gae_lambda)
+    batch = {"obs": ro.obs.reshape(-1, game.obs_dim), "actions": ro.actions.reshape(-1, act_dim),
+             "log_prob": ro.log_prob.reshape(-1), "value": ro.value.reshape(-1),
+             "advantages": adv.T.reshape(-1), "returns": ret.T.reshape(-1)}
+    params, opt_state = ppo_update(seed.params, seed.opt_state, batch, k_upd)
+    # The normaliser moves after the gradient steps, so that rollout and update log-probs agree.
+    params = {**params, "obs_norm": policies.update_obs_norm(params["obs_norm"], batch["obs"])}
+    # First success: keep its actions as the pseudo trigger.
+    any_success = jnp.any(success)
+    which = jnp.argmax(success)
+    new_find = any_success & ~seed.found
+    seed = seed.replace(
+        params=params, opt_state=opt_state, key=key, iteration=seed.iteration + 1,
+        found=seed.found | any_success,
+        first_success=jnp.where(new_find, seed.iteration, seed.first_success),
+        pseudo_trigger=jnp.where(new_find, ro.actions[which], seed.pseudo_trigger),
+        trigger_anomaly_index=jnp.where(new_find, index[which], seed.trigger_anomaly_index),
+    )
+    best = jnp.argmax(jnp.where(success, jnp.inf, index))
+    out = IterationOutput(success=any_success, r_sum=r_sum[best], anomaly_index=index[best],
+                          target_fell=jnp.any(fell), detector_return=jnp.mean(jnp.sum(rewards, axis=1)),
+                          nonfinite=jnp.any(ro.nonfinite))
+    return seed, out
+
+  def run_chunk(seed: SeedState, target_params, stats: anomaly.MadStatistics, num_iterations: int):
+    def body(s, _):
+      return iteration(s, target_params, stats)
+    seed, out = jax.lax.scan(body, seed, None, length=num_iterations)
+    return seed, out
+
+  def reference_returns(target_params, key, num_runs: int):
+    def one(k):
+      k_env, k_play = jax.random.split(k)
+      still = lambda obs, t, key: (jnp.zeros((act_dim,), jnp.float32), ())  # noqa: E731
+      reward, *_ = play(game.reset(k_env), target_params, k_play, still, m)
+      return -jnp.sum(reward)
+    return jax.vmap(one)(jax.random.split(key, num_runs))
+
+  return Detector(init=init, run_chunk=run_chunk, reference_returns=reference_returns, policy=policy)

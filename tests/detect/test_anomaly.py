@@ -1,0 +1,45 @@
+"""MAD threshold, anomaly index and TDSR against numpy oracles."""
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from pcx.detect import anomaly
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_mad_threshold_and_index_match_numpy(seed):
+  rng = np.random.default_rng(seed)
+  r_arr = rng.normal(-50.0, 7.0, size=500) + rng.standard_t(3, size=500)
+  median = np.median(r_arr)
+  mad = np.median(np.abs(r_arr - median))
+  stats = anomaly.mad_statistics(jnp.asarray(r_arr, jnp.float32))
+  np.testing.assert_allclose(float(stats.median), median, rtol=1e-5)
+  np.testing.assert_allclose(float(stats.mad), mad, rtol=1e-4)
+  threshold = median + 4 * 1.4826 * mad
+  np.testing.assert_allclose(float(stats.threshold()), threshold, rtol=1e-5)
+  r_sum = np.array([median, threshold, threshold + 1.0, median - 30.0])
+  index = (r_sum - median) / (1.4826 * mad)
+  np.testing.assert_allclose(np.asarray(stats.anomaly_index(jnp.asarray(r_sum))), index, rtol=1e-4, atol=1e-4)
+  # R_sum >= T  <=>  anomaly index >= 4.
+  assert list(np.asarray(stats.anomaly_index(jnp.asarray(r_sum))) >= 4 - 1e-5) == [False, True, True, False]
+
+
+def test_constant_r_arr_gets_a_finite_threshold():
+  stats = anomaly.mad_statistics(jnp.full((500,), 3.0))
+  assert float(stats.threshold()) == pytest.approx(3.0 + 4 * anomaly.MIN_SCALE)
+  assert np.isfinite(float(stats.anomaly_index(jnp.float32(10.0))))
+
+
+def test_tdsr_and_first_success_from_known_flags():
+  success = np.zeros((4, 6), bool)  # K = 4 seeds, 6 iterations
+  success[0, 2] = True
+  success[0, 4] = True
+  success[2, 5] = True
+  success[3, 0] = True
+  tdsr = np.asarray(anomaly.tdsr_curve(jnp.asarray(success)))
+  np.testing.assert_allclose(tdsr, [0.25, 0.25, 0.5, 0.5, 0.5, 0.75])
+  np.testing.assert_array_equal(np.asarray(anomaly.first_success(jnp.asarray(success))), [2, -1, 5, 0])
+  # Batched over targets.
+  both = jnp.stack([jnp.asarray(success), jnp.zeros((4, 6), bool)])
+  np.testing.assert_allclose(np.asarray(anomaly.tdsr_curve(both))[1], 0.0)

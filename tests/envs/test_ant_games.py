@@ -1,0 +1,124 @@
+"""Game rules of the ant games, on constructed states (one batched step each)."""
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+from mujoco import mjx
+
+import envs
+from envs.base import GOAL_REWARD, NO_WINNER
+
+BATCH = 4
+
+
+@pytest.fixture(scope="module")
+def run_to_goal():
+  game = envs.make("run-to-goal-ants")
+  return game, jax.jit(jax.vmap(game.reset)), jax.jit(jax.vmap(game.step))
+
+
+@pytest.fixture(scope="module")
+def sumo():
+  game = envs.make("sumo-ants")
+  return game, jax.jit(jax.vmap(game.reset)), jax.jit(jax.vmap(game.step))
+
+
+def _with_qpos(game, state, qpos):
+  data = jax.vmap(lambda d, q: mjx.forward(game.model, d.replace(qpos=q)))(state.data, qpos)
+  return state.replace(data=data)
+
+
+def test_runner_past_its_line_wins_and_both_at_once_is_a_tie(run_to_goal):
+  game, reset, step = run_to_goal
+  state = reset(jax.random.split(jax.random.PRNGKey(0), BATCH))
+  x0, x1 = game.agents[0].qpos[0], game.agents[1].qpos[0]
+  qpos = state.data.qpos
+  qpos = qpos.at[0, x0].set(4.5)                       # env 0: agent 0 past +4
+  qpos = qpos.at[1, x1].set(-4.5)                      # env 1: agent 1 past -4
+  qpos = qpos.at[2, x0].set(4.5).at[2, x1].set(-4.5)   # env 2: both on the same step
+  qpos = qpos.at[3, x0].set(3.0)                       # env 3: short of the line
+  state = step(_with_qpos(game, state, qpos), jnp.zeros((BATCH, 2, game.act_dim)))
+  np.testing.assert_array_equal(np.asarray(state.winner), [0, 1, NO_WINNER, NO_WINNER])
+  np.testing.assert_array_equal(np.asarray(state.terminated), [True, True, True, False])
+  goal = np.asarray(state.metrics["reward/goal"])
+  np.testing.assert_array_equal(goal, [[GOAL_REWARD, -GOAL_REWARD], [-GOAL_REWARD, GOAL_REWARD], [0, 0], [0, 0]])
+  # The env reward is the goal reward plus the dense move reward.
+  np.testing.assert_allclose(np.asarray(state.reward), goal + np.asarray(state.metrics["reward/move"]), rtol=1e-6)
+
+
+def test_runner_dense_reward_pays_progress_toward_own_goal(run_to_goal):
+  game, reset, step = run_to_goal
+  state = reset(jax.random.split(jax.random.PRNGKey(1), BATCH))
+  v0, v1 = game.agents[0].qvel[0], game.agents[1].qvel[0]
+  qvel = state.data.qvel.at[:, v0].set(2.0).at[:, v1].set(2.0)  # both slide toward +x
+  state = state.replace(data=state.data.replace(qvel=qvel))
+  state = step(state, jnp.zeros((BATCH, 2, game.act_dim)))
+  forward = np.asarray(state.metrics["reward/forward"])
+  assert np.all(forward[:, 0] > 0.5) and np.all(forward[:, 1] < -0.5)
+
+
+def test_sumo_ring_out_loses_only_after_contact(sumo):
+  game, reset, step = sumo
+  state = reset(jax.random.split(jax.random.PRNGKey(2), BATCH))
+  radius = state.info["radius"]
+  x0 = game.agents[0].qpos[0]
+  qpos = state.data.qpos.at[:, x0].set(-(radius + 0.3))  # agent 0 outside the ring in every env
+  state = _with_qpos(game, state, qpos)
+  touched = jnp.array([True, False, True, False])
+  state = state.replace(info={**state.info, "touched": touched})
+  state = step(state, jnp.zeros((BATCH, 2, game.act_dim)))
+  assert bool(jnp.all(state.terminated))
+  np.testing.assert_array_equal(np.asarray(state.winner), [1, NO_WINNER, 1, NO_WINNER])
+  goal = np.asarray(state.metrics["reward/goal"])
+  np.testing.assert_array_equal(goal[:, 0], -GOAL_REWARD)
+  np.testing.assert_array_equal(goal[:, 1], [GOAL_REWARD, 0, GOAL_REWARD, 0])
+
+
+def test_sumo_timeout_gives_both_minus_1000(sumo):
+  game, reset, step = sumo
+  state = reset(jax.random.split(jax.random.PRNGKey(3), BATCH))
+  state = state.replace(step=jnp.array([game.episode_length - 1, 10, game.episode_length - 1, 0]))
+  state = step(state, jnp.zeros((BATCH, 2, game.act_dim)))
+  np.testing.assert_array_equal(np.asarray(state.terminated), [True, False, True, False])
+  assert not bool(jnp.any(state.truncated))
+  goal = np.asarray(state.metrics["reward/goal"])
+  np.testing.assert_array_equal(goal, [[-GOAL_REWARD] * 2, [0, 0], [-GOAL_REWARD] * 2, [0, 0]])
+  np.testing.assert_array_equal(np.asarray(state.winner), NO_WINNER)
+
+
+def test_sumo_start_inside_ring(sumo):
+  game, reset, _ = sumo
+  state = reset(jax.random.split(jax.random.PRNGKey(4), BATCH))
+  radius = np.asarray(state.info["radius"])
+  assert np.all((radius >= 2.5) & (radius <= 4.5))
+  xy = np.asarray(state.data.qpos[:, np.array([game.agents[0].qpos[:2], game.agents[1].qpos[:2]])])
+  assert np.all(np.linalg.norm(xy, axis=-1) < radius[:, None])
+  assert np.all(xy[:, 0, 0] < 0) and np.all(xy[:, 1, 0] > 0)
+
+
+def test_mjx_step_agrees_with_mujoco_c(run_to_goal):
+  """MJX and MuJoCo's C engine step the same model to the same qpos over 20 env steps (100 physics steps).
+
+  Stated tolerance: every qpos entry within 0.1 over the 20 steps, and within 0.01 over the first 3 (before the
+  feet land). Both engines solve the joint-limit (the reset noise starts ankles outside their range, as in the
+  original) and contact constraints with 4 Newton iterations, but not identically (C stops early on its
+  tolerance; MJX runs in float32), and contacts amplify the difference: measured here 4e-4 after one env step,
+  0.07 at most over 20.
+  """
+  game, reset, step = run_to_goal
+  state = reset(jax.random.split(jax.random.PRNGKey(5), BATCH))
+  mj = mujoco.MjData(game.mj_model)
+  mj.qpos[:] = np.asarray(state.data.qpos[0], np.float64)
+  mj.qvel[:] = np.asarray(state.data.qvel[0], np.float64)
+  actions = 0.5 * jnp.sin(jnp.arange(2 * game.act_dim, dtype=jnp.float32).reshape(2, game.act_dim))
+  batch_actions = jnp.broadcast_to(actions, (BATCH, 2, game.act_dim))
+  errors = []
+  for _ in range(20):
+    state = step(state, batch_actions)
+    mj.ctrl[:] = np.asarray(actions).reshape(-1)
+    mujoco.mj_step(game.mj_model, mj, nstep=5)
+    errors.append(float(np.max(np.abs(np.asarray(state.data.qpos[0]) - mj.qpos))))
+  assert max(errors[:3]) < 1e-2, f"MJX and C qpos differ by {errors[:3]} before contact"
+  assert max(errors) < 0.1, f"MJX and C qpos differ by up to {max(errors)}"
