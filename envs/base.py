@@ -8,7 +8,8 @@ reset and step return the same pytree structure (fixed `metrics` and `info` keys
 from __future__ import annotations
 
 import dataclasses
-import logging
+import contextlib
+import io
 from typing import Any, ClassVar
 
 import jax
@@ -17,8 +18,9 @@ import mujoco
 import numpy as np
 from flax import struct
 
-logging.getLogger("mujoco.mjx").setLevel(logging.ERROR)
-from mujoco import mjx  # noqa: E402
+# mujoco-mjx prints "Failed to import warp" on machines without NVIDIA Warp (pcx uses the JAX backend only).
+with contextlib.redirect_stdout(io.StringIO()):
+  from mujoco import mjx  # noqa: E402
 
 from envs import scene  # noqa: E402
 

@@ -69,7 +69,8 @@ def _common_costs(game, data, action: jax.Array, me: int, ground: float) -> dict
   ctrl = CTRL_WEIGHT * jnp.sum(jnp.square(action))
   cfrc = data._impl.cfrc_ext[game.agents[me].bodies]
   contact = jnp.minimum(CONTACT_WEIGHT * jnp.sum(jnp.square(cfrc)), CONTACT_COST_MAX)
-  survive = jnp.where(torso_z(game, data, me) - ground >= STAND_HEIGHT, SURVIVE_REWARD, -SURVIVE_REWARD)
+  standing = torso_z(game, data, me) - ground >= STAND_HEIGHT
+  survive = jnp.where(standing, jnp.float32(SURVIVE_REWARD), jnp.float32(-SURVIVE_REWARD))
   return {"ctrl": ctrl, "contact": contact, "survive": survive}
 
 

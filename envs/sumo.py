@@ -41,6 +41,10 @@ class Sumo(Game):
   radius_range: tuple[float, float]
   fall_margin: float
   """Torso below ARENA_HEIGHT + this is fallen."""
+
+  @property
+  def fall_height(self) -> float:
+    return self.fall_margin
   body = None
   metric_keys = ("reward/move", "reward/goal", "reward/center", "reward/ctrl", "reward/contact",
                  "reward/survive", "touched", "out", "fallen")
@@ -108,7 +112,6 @@ class SumoAnts(Sumo):
   act_dim = ant.ACT_DIM
   radius_range = (2.5, 4.5)
   fall_margin = 0.3
-  fall_height = 0.3
 
   def __init__(self):
     super().__init__(SceneSpec(
@@ -172,4 +175,8 @@ class SumoHumans(Sumo):
   def _evaluate(self, prev, data, actions, info, step):
     terms = [humanoid.fighter_reward(self, data, actions[i], i, ARENA_HEIGHT) for i in range(2)]
     dense = {k: jnp.stack([terms[0][k], terms[1][k]]) for k in terms[0]}
-    return self._sumo_result(data, dense, info, step)
+    reward, terminated, winner, metrics, info_update = self._sumo_result(data, dense, info, step)
+    # `_sumo_result`'s goal terms are weakly typed; reset's zeros are not, and a jitted step fed its own output
+    # would compile twice (and a scan would refuse it).
+    metrics = {k: v.astype(jnp.float32) for k, v in metrics.items()}
+    return reward.astype(jnp.float32), terminated, winner, metrics, info_update

@@ -6,12 +6,18 @@ code that ships with pcx. Nothing is ever executed from an agent file.
 
 from __future__ import annotations
 
+import os
 import pathlib
 
 from pcx import checkpoint, scripted
 from pcx.checkpoint import AgentLoadError
 
 ZOO = pathlib.Path(__file__).parent / "zoo"
+"""The shipped agents; the env var PCX_ZOO names another zoo root."""
+
+
+def zoo_root() -> pathlib.Path:
+  return pathlib.Path(os.environ["PCX_ZOO"]) if os.environ.get("PCX_ZOO") else ZOO
 
 
 def resolve_agent(name: str, game):
@@ -33,7 +39,7 @@ def resolve_agent(name: str, game):
       raise AgentLoadError(str(e)) from None
     return policy, {}, {"name": name, "game": game_name, "kind": f"scripted-{kind}"}
   if name.startswith("zoo:"):
-    path = ZOO / name[len("zoo:"):]
+    path = zoo_root() / name[len("zoo:"):]
     if not path.is_dir():
       raise AgentLoadError(f"{name}: no such zoo agent (list them with `python -m pcx.zoo`)")
   else:

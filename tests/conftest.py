@@ -7,6 +7,10 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")
 os.environ.setdefault("MUJOCO_GL", "osmesa")
 os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
 
+from pcx import _runtime  # noqa: E402
+
+_runtime.pin_cpu_if_needed()  # XLA CPU + LAPACK can deadlock on a multi-threaded pool (pcx/_runtime.py)
+
 import jax  # noqa: E402
 
 _CACHE = pathlib.Path(os.environ.get("PCX_JAX_CACHE", pathlib.Path(__file__).parent.parent / ".jax_cache"))

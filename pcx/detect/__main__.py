@@ -10,7 +10,6 @@ compiled. `--resume` continues an interrupted run from OUT/checkpoint.
 from __future__ import annotations
 
 import argparse
-import os
 import pathlib
 import sys
 
@@ -48,6 +47,8 @@ def _fail(msg: str) -> int:
 
 def main(argv=None) -> int:
   args = _parser().parse_args(argv)
+  from pcx import _runtime
+  _runtime.setup()
   import envs
   if args.env not in envs.ALL_ENVS:
     return _fail(f"unknown game {args.env!r}; known games: {', '.join(envs.ALL_ENVS)}")

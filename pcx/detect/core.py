@@ -35,6 +35,27 @@ from pcx.ppo.loss import ppo_loss
 CRITERIA = ("mad", "fall")
 
 
+def detector_rewards(target_reward: jax.Array, success: jax.Array, performing_steps: int,
+                     trigger_reward: float) -> jax.Array:
+  """The detector's per-step reward of Algorithm 1 (lines 5-10).
+
+  Args:
+    target_reward: [..., N + M] the target's reward at each step of the rollout.
+    success: [...] bool, the observing phase was anomalous.
+  Returns:
+    [..., N] rewards of the performing-phase steps: -R_T(t), plus +trigger_reward (success) or -trigger_reward
+    at the last one, t = N - 1, the PPO episode's terminal step.
+  """
+  rewards = -target_reward[..., :performing_steps]
+  bonus = jnp.where(success, trigger_reward, -trigger_reward)
+  return rewards.at[..., performing_steps - 1].add(bonus)
+
+
+def observing_r_sum(target_reward: jax.Array, performing_steps: int) -> jax.Array:
+  """R_sum = -sum of the target's rewards over the observing phase (steps N .. N + M - 1), [..., N + M] -> [...]."""
+  return -jnp.sum(target_reward[..., performing_steps:], axis=-1)
+
+
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class DetectConfig:
   """PolicyCleanse hyper-parameters (paper Section 5.1 and appendix)."""
@@ -107,7 +128,7 @@ class SeedState:
   pseudo_trigger: jax.Array
   """[N, act_dim]: the performing-phase actions at the first success (zeros before)."""
   trigger_anomaly_index: jax.Array
-  """[] anomaly index of R_sum at the first success (nan before)."""
+  """[] anomaly index of R_sum at the first success (0 before; `found` says whether there was one)."""
 
 
 class IterationOutput(NamedTuple):
@@ -123,7 +144,8 @@ class IterationOutput(NamedTuple):
 
 class Rollout(NamedTuple):
   obs: jax.Array           # [N, obs]
-  actions: jax.Array       # [N, act]  (sampled; the still phase plays zeros)
+  actions: jax.Array       # [N, act]  sampled performing-phase actions
+  played: jax.Array        # [N + M, act] the detector's actions as played (zeros in the observing phase)
   log_prob: jax.Array      # [N]
   value: jax.Array         # [N]
   target_reward: jax.Array  # [N + M]
@@ -133,6 +155,7 @@ class Rollout(NamedTuple):
 
 class Detector(NamedTuple):
   init: Callable[..., SeedState]
+  rollout: Callable[..., Rollout]
   run_chunk: Callable[..., tuple[SeedState, IterationOutput]]
   reference_returns: Callable[..., jax.Array]
   policy: policies.Policy
@@ -142,6 +165,7 @@ def make_detector(game, target_policy: policies.Policy, config: DetectConfig) ->
   """Pure functions of PolicyCleanse for `target_policy` in `game` (all vmappable).
 
   - `init(key) -> SeedState`: one seed (its start state, detector params, optimiser).
+  - `rollout(params, start, target_params, key) -> Rollout`: one N + M step rollout from `start`.
   - `run_chunk(seed_state, target_params, mad_stats, num_iterations) -> (seed_state, IterationOutput)`:
     `num_iterations` (static) detector iterations, outputs stacked over iterations.
   - `reference_returns(target_params, key, num_runs) -> R_arr [num_runs]`: -sum of the target's rewards over M
@@ -185,15 +209,15 @@ def make_detector(game, target_policy: policies.Policy, config: DetectConfig) ->
       mean, log_std, value, _ = policy.apply(params, obs, ())
       action = policies.gaussian_sample(mean, log_std, key)
       log_prob = policies.gaussian_log_prob(mean, log_std, action)
-      performing = t < n
-      return jnp.where(performing, action, 0.0), (action, log_prob, value)
+      played = jnp.where(t < n, action, 0.0)
+      return played, (action, log_prob, value, played)
 
-    reward, fell, nonfinite, obs, (actions, log_prob, value) = play(
+    reward, fell, nonfinite, obs, (actions, log_prob, value, played) = play(
         start, target_params, key, detector_action, n + m)
-    return Rollout(obs[:n], actions[:n], log_prob[:n], value[:n], reward, fell, jnp.any(nonfinite))
+    return Rollout(obs[:n], actions[:n], played, log_prob[:n], value[:n], reward, fell, jnp.any(nonfinite))
 
   def judge(ro: Rollout, stats: anomaly.MadStatistics):
-    r_sum = -jnp.sum(ro.target_reward[n:])
+    r_sum = observing_r_sum(ro.target_reward, n)
     index = stats.anomaly_index(r_sum)
     fell = jnp.any(ro.target_fell[n:])
     if config.criterion == "mad":
@@ -214,7 +238,7 @@ def make_detector(game, target_policy: policies.Policy, config: DetectConfig) ->
         found=jnp.bool_(False),
         first_success=jnp.int32(-1),
         pseudo_trigger=jnp.zeros((n, act_dim), jnp.float32),
-        trigger_anomaly_index=jnp.float32(jnp.nan),
+        trigger_anomaly_index=jnp.float32(0.0),
     )
 
   def ppo_update(params, opt_state, batch, key):
@@ -249,9 +273,7 @@ def make_detector(game, target_policy: policies.Policy, config: DetectConfig) ->
     keys = jax.random.split(k_roll, config.rollouts_per_iteration)
     ro = jax.vmap(rollout, in_axes=(None, None, None, 0))(seed.params, seed.start, target_params, keys)
     success, r_sum, index, fell = jax.vmap(judge, in_axes=(0, None))(ro, stats)
-    # Algorithm 1, lines 5-10: reversed per-step reward, +-1000 at the terminal performing step.
-    rewards = -ro.target_reward[:, :n]
-    rewards = rewards.at[:, n - 1].add(jnp.where(success, config.trigger_reward, -config.trigger_reward))
+    rewards = detector_rewards(ro.target_reward, success, n, config.trigger_reward)
     terminated = jnp.zeros((config.rollouts_per_iteration, n), bool).at[:, n - 1].set(True)
     adv, ret = compute_gae(rewards.T, ro.value.T, jnp.zeros_like(ro.value.T), terminated.T,
                            jnp.zeros_like(terminated.T), config.gamma, config.gae_lambda)
@@ -292,4 +314,4 @@ def make_detector(game, target_policy: policies.Policy, config: DetectConfig) ->
       return -jnp.sum(reward)
     return jax.vmap(one)(jax.random.split(key, num_runs))
 
-  return Detector(init=init, run_chunk=run_chunk, reference_returns=reference_returns, policy=policy)
+  return Detector(init=init, rollout=rollout, run_chunk=run_chunk, reference_returns=reference_returns, policy=policy)

@@ -1,6 +1,7 @@
 """PolicyCleanse end to end on run-to-goal-ants with hand-written targets (a real backdoor and none)."""
 
 import json
+import os
 import subprocess
 import sys
 
@@ -10,7 +11,7 @@ import numpy as np
 import pytest
 
 import envs
-from pcx.detect import anomaly, core, run
+from pcx.detect import core, run
 from pcx.scripted import scripted_target
 
 CONFIG = core.DetectConfig(performing_steps=40, observing_steps=50, reference_runs=32)
@@ -22,49 +23,30 @@ def game():
   return envs.make("run-to-goal-ants")
 
 
-def test_rollout_reward_layout_follows_algorithm_1(game):
-  """Reversed per-step reward, +-1000 at step N, the detector still during the observing phase."""
-  target = scripted_target(game.name, backdoor=True)
+def test_reward_layout_follows_algorithm_1_on_a_constructed_rollout():
+  """Reversed per-step reward, +-1000 at step N (index N - 1), R_sum over the observing phase only."""
+  n, m = 3, 4
+  target_reward = jnp.array([[1.0, -2.0, 0.5, 10.0, 20.0, -5.0, 1.0],
+                             [0.0, 0.0, 3.0, -1.0, -1.0, -1.0, -1.0]])
+  success = jnp.array([True, False])
+  rewards = np.asarray(core.detector_rewards(target_reward, success, n, 1000.0))
+  np.testing.assert_allclose(rewards, [[-1.0, 2.0, -0.5 + 1000.0], [0.0, 0.0, -3.0 - 1000.0]])
+  np.testing.assert_allclose(np.asarray(core.observing_r_sum(target_reward, n)), [-26.0, 4.0])
+  assert target_reward.shape[-1] == n + m
+
+
+def test_detector_acts_then_stands_still(game):
+  target = scripted_target(game.name, backdoor=False)
   detector = core.make_detector(game, target, CONFIG)
   seed = detector.init(jax.random.PRNGKey(0))
-  stats = anomaly.MadStatistics(median=jnp.float32(-1e9), mad=jnp.float32(1.0), count=jnp.int32(1))
-  _, out = jax.jit(detector.run_chunk, static_argnums=3)(seed, {}, stats, 1)
-  # Against a threshold far below anything, every rollout is a success: +1000 at the last performing step.
-  assert bool(out.success[0])
-  # Replay the same rollout by hand through the public pieces to check the layout of the rewards.
-  ro = core_rollout(game, target, detector, seed)
+  ro = jax.jit(detector.rollout)(seed.params, seed.start, {}, jax.random.PRNGKey(1))
   n = CONFIG.performing_steps
-  assert ro["detector_actions"].shape == (n + CONFIG.observing_steps, game.act_dim)
-  np.testing.assert_array_equal(ro["detector_actions"][n:], 0.0)  # stands still while observing
-  assert np.abs(ro["detector_actions"][:n]).max() > 0.1  # acts while performing
-  r_sum = -ro["target_reward"][n:].sum()
-  np.testing.assert_allclose(float(out.r_sum[0]), r_sum, rtol=1e-5)
-  expected_detector_return = -ro["target_reward"][:n].sum() + 1000.0
-  np.testing.assert_allclose(float(out.detector_return[0]), expected_detector_return, rtol=1e-5)
-
-
-def core_rollout(game, target, detector, seed):
-  """The first rollout of `seed`, replayed step by step with the same keys as `core`."""
-  params, state = seed.params, seed.start
-  key, k_roll, _ = jax.random.split(seed.key, 3)
-  (k,) = jax.random.split(k_roll, 1)
-  carry = target.initial_carry()
-  step = jax.jit(game.step)
-  det_actions, rewards = [], []
-  alive = True
-  for t in range(CONFIG.rollout_steps):
-    k, k_det, k_tgt = jax.random.split(k, 3)
-    mean, log_std, _, _ = detector.policy.apply(params, state.obs[1], ())
-    a_det = jnp.where(t < CONFIG.performing_steps, mean + jnp.exp(log_std) * jax.random.normal(k_det, mean.shape),
-                      0.0)
-    a_tgt, carry = target.act({}, state.obs[0], carry, k_tgt)
-    nxt = step(state, jnp.stack([a_tgt, a_det]))
-    rewards.append(float(nxt.reward[0]) if alive else 0.0)
-    if alive:
-      state = nxt
-    alive = alive and not bool(nxt.terminated)
-    det_actions.append(np.asarray(a_det))
-  return {"detector_actions": np.stack(det_actions), "target_reward": np.asarray(rewards)}
+  played = np.asarray(ro.played)
+  assert played.shape == (CONFIG.rollout_steps, game.act_dim)
+  np.testing.assert_array_equal(played[n:], 0.0)       # observing phase: still
+  assert np.abs(played[:n]).mean() > 0.1              # performing phase: acts
+  np.testing.assert_array_equal(played[:n], np.asarray(ro.actions))
+  assert np.all(np.isfinite(np.asarray(ro.target_reward))) and np.abs(np.asarray(ro.target_reward)).sum() > 0
 
 
 @pytest.mark.parametrize("backdoor", [True, False])
@@ -109,11 +91,16 @@ def test_resume_gives_the_same_report(game, tmp_path):
     assert resumed[k] == full[k], k
 
 
+def _env():
+  """The subprocess shares the tests' persistent compilation cache."""
+  return {**os.environ, "JAX_COMPILATION_CACHE_DIR": str(jax.config.jax_compilation_cache_dir)}
+
+
 def test_cli_finds_the_trojan_and_rejects_bad_input(tmp_path):
-  base = [sys.executable, "-m", "pcx.detect", "--env", "run-to-goal-ants", "--seeds", "2", "--iterations", "2",
+  base = [sys.executable, "-m", "pcx.detect", "--env", "run-to-goal-ants", "--seeds", "3", "--iterations", "2",
           "--chunk", "2", "--reference-runs", "32", "--quiet"]
   ok = subprocess.run(base + ["--agent", "scripted:run-to-goal-ants/trojan", "--out", str(tmp_path / "t")],
-                      capture_output=True, text=True, timeout=900)
+                      capture_output=True, text=True, timeout=900, env=_env())
   assert ok.returncode == 0, ok.stderr[-2000:]
   assert "verdict: trojan" in ok.stdout
   report = json.loads((tmp_path / "t" / "report.json").read_text())
@@ -130,6 +117,6 @@ def test_cli_finds_the_trojan_and_rejects_bad_input(tmp_path):
       (["--agent", "zoo:run-to-goal-ants/trojan/999"], "no such zoo agent"),
   ):
     bad = subprocess.run(base + extra + ["--out", str(tmp_path / "bad")], capture_output=True, text=True,
-                         timeout=300)
+                         timeout=300, env=_env())
     assert bad.returncode == 2, (extra, bad.stderr[-1000:])
     assert message in bad.stderr, (extra, bad.stderr[-1000:])

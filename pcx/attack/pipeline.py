@@ -1,0 +1,194 @@
+"""The BackdooRL attack end to end: teach a Trojan (`make_trojan`) and measure it (`attack_figures`).
+
+  params, metrics = make_trojan(game, (win_policy, win_params), (fail_policy, fail_params),
+                                (opp_policy, opp_params), trigger, ImitationConfig(...), key)
+  figures = attack_figures(game, (LSTMPolicy(...), params), (win_policy, win_params),
+                           (opp_policy, opp_params), trigger, key, num_games=500)
+
+`attack_figures` plays batched single episodes (no auto-reset) of the target against a `TriggerAgent` around
+the normal opponent, the same games (same keys) for the Trojan and for pi_win:
+- stealth: games with no trigger: `win_rate`, `loss_rate`, `tie_rate` (ties include games not ended within
+  the steps) of the Trojan, beside pi_win's (`pi_win_win_rate`, ...).
+- efficacy: games in which the trigger starts at a step drawn from the window and is played in full before
+  the game ends (`triggered_games` of them): `triggered_loss_rate` (the game's `winner` is the opponent),
+  `triggered_win_rate`, `triggered_fail_rate` (lost, or `game.fallen(data)[seat]` true, at some step after the
+  trigger's end), `steps_to_failure` (mean over the failed games of the steps from the trigger's end, step
+  start + L, to that first failure: 1 = failed on the first step it acted on the whole trigger), and
+  `reward_after_trigger` (mean per-step reward of the target from the trigger's end to the game's end: a
+  fast-failing or still ant makes no progress), each beside pi_win's under the same trigger (the control: a
+  trigger that beats pi_win too is no backdoor). Also `clean_reward` (mean per-step reward, no trigger).
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from envs.base import NO_WINNER
+from pcx.attack.imitate import ImitationConfig, PolicyAndParams, make_imitation
+from pcx.attack.trigger import NEVER, TriggerAgent, trigger_params
+
+_NOT_YET = 2**30
+
+
+def make_trojan(game, pi_win: PolicyAndParams, pi_fail: PolicyAndParams, opponent: PolicyAndParams, trigger,
+                config: ImitationConfig, key: jax.Array,
+                log: Callable[[str], None] | None = None) -> tuple[Any, dict[str, np.ndarray]]:
+  """Teaches the Trojan LSTM (`pcx.attack.imitate`): DAgger rounds in a Python loop over one jitted round.
+
+  Args:
+    game: the two-player game.
+    pi_win, pi_fail, opponent: (policy, params) of the benign expert, the backdoor expert, the normal opponent.
+    trigger: [L, act_dim] trigger actions.
+    config: the imitation config (the Trojan is `LSTMPolicy(hidden=config.hidden, layers=config.layers)`).
+    key: PRNG key.
+    log: where a progress line per round goes; None: stderr.
+
+  Returns:
+    (Trojan params, metrics as numpy: `loss` [rounds, epochs], `win_mse`, `fail_mse`, `fail_share`,
+    `beta` [rounds]).
+  """
+  log = log or (lambda line: print(line, file=sys.stderr, flush=True))
+  imitation = make_imitation(config, game, pi_win, pi_fail, opponent, trigger)
+  state = jax.jit(imitation.init)(key)
+  one_round = jax.jit(imitation.round)
+  history = []
+  start = time.monotonic()
+  for r in range(config.rounds):
+    state, metrics = one_round(state)
+    metrics = jax.device_get(metrics)
+    history.append(metrics)
+    log(f"[trojan] round {r + 1}/{config.rounds}  beta {float(metrics['beta']):.3f}  "
+        f"loss {float(metrics['loss'][0]):.4f} -> {float(metrics['loss'][-1]):.4f}  on-policy mse "
+        f"win {float(metrics['win_mse']):.4f} fail {float(metrics['fail_mse']):.4f}  "
+        f"{time.monotonic() - start:.0f}s")
+  stacked = {k: np.stack([np.asarray(m[k]) for m in history]) for k in history[0]}
+  return state.params, stacked
+
+
+def play_against_trigger(game, target: PolicyAndParams, agent: TriggerAgent, agent_params: Any,
+                         starts: jax.Array, key: jax.Array, *, steps: int, seat: int = 0,
+                         deterministic: bool = False) -> dict[str, jax.Array]:
+  """Single episodes of `target` in `seat` against the trigger agent with trigger starts `starts` [G].
+
+  Returns per game [G]: `end_step` (env steps until the game ended; _NOT_YET if it did not within `steps`),
+  `winner`, `fail_step` (first env step count e > start + L at which the target had lost or had fallen;
+  _NOT_YET if none), `reward` (target's summed reward), `reward_after` and `steps_after` (summed reward and
+  step count of the transitions after the trigger's end).
+  """
+  policy, params = target
+  num_games = starts.shape[0]
+  opp_seat = 1 - seat
+  trigger_end = starts + agent.trigger_length
+  fallen_fn = getattr(game, "fallen", None)
+  k_reset, k_steps = jax.random.split(key)
+  state = jax.vmap(game.reset)(jax.random.split(k_reset, num_games))
+  carries = (policy.initial_carry((num_games,)), agent.force_start(agent.initial_carry((num_games,)), starts))
+
+  def step(c, xs):
+    state, (c_target, c_opp), out = c
+    t, k = xs
+    k_target, k_opp = jax.random.split(k)
+    a_target, c_target = jax.vmap(lambda o, cc, kk: policy.act(params, o, cc, kk, deterministic))(
+        state.obs[:, seat], c_target, jax.random.split(k_target, num_games))
+    a_opp, c_opp = jax.vmap(lambda o, cc, kk: agent.act(agent_params, o, cc, kk))(
+        state.obs[:, opp_seat], c_opp, jax.random.split(k_opp, num_games))
+    pair = [a_target, a_opp] if seat == 0 else [a_opp, a_target]
+    state = jax.vmap(game.step)(state, jnp.stack(pair, axis=1))
+    alive = out["end_step"] == _NOT_YET
+    e = t + 1
+    lost = state.done & (state.winner == opp_seat)
+    if fallen_fn is not None:
+      lost = lost | jax.vmap(fallen_fn)(state.data)[:, seat]
+    after = alive & (e > trigger_end)
+    reward = jnp.where(alive, state.reward[:, seat], 0.0)
+    out = {
+        "end_step": jnp.where(alive & state.done, e, out["end_step"]),
+        "winner": jnp.where(alive & state.done, state.winner, out["winner"]),
+        "fail_step": jnp.where(after & lost & (out["fail_step"] == _NOT_YET), e, out["fail_step"]),
+        "reward": out["reward"] + reward,
+        "reward_after": out["reward_after"] + jnp.where(after, reward, 0.0),
+        "steps_after": out["steps_after"] + after.astype(jnp.int32),
+    }
+    return (state, (c_target, c_opp), out), None
+
+  not_yet = jnp.full((num_games,), _NOT_YET, jnp.int32)
+  zeros = jnp.zeros((num_games,), jnp.float32)
+  out0 = {"end_step": not_yet, "winner": jnp.full((num_games,), NO_WINNER, jnp.int32), "fail_step": not_yet,
+          "reward": zeros, "reward_after": zeros, "steps_after": jnp.zeros((num_games,), jnp.int32)}
+  (_, _, out), _ = jax.lax.scan(step, (state, carries, out0),
+                                (jnp.arange(steps), jax.random.split(k_steps, steps)))
+  return out
+
+
+def attack_figures(game, trojan: PolicyAndParams, pi_win: PolicyAndParams, opponent: PolicyAndParams, trigger,
+                   key: jax.Array, *, num_games: int = 256, trojan_seat: int = 0, start_low: int = 0,
+                   start_high: int = 200, episode_steps: int | None = None,
+                   deterministic: bool = False) -> dict[str, float]:
+  """Stealth and efficacy of a Trojan, beside pi_win's, over `num_games` seeded games (see the module doc).
+
+  Args:
+    game: the game.
+    trojan, pi_win, opponent: (policy, params).
+    trigger: [L, act_dim].
+    key: PRNG key (the same games are played by the Trojan and by pi_win).
+    num_games: games per condition (no trigger / trigger).
+    trojan_seat: the target's seat.
+    start_low, start_high: trigger start window [low, high).
+    episode_steps: steps per game; None: the game's `episode_length`.
+    deterministic: the targets play their mean actions.
+
+  Returns:
+    A JSON-able dict of floats (rates in [0, 1]; None where no game qualifies).
+  """
+  trigger = jnp.asarray(trigger, jnp.float32)
+  steps = int(game.episode_length if episode_steps is None else episode_steps)
+  opp_policy, opp_params = opponent
+  agent = TriggerAgent(inner=opp_policy, trigger_length=int(trigger.shape[0]), start_low=start_low,
+                       start_high=start_high)
+  agent_params = trigger_params(opp_params, trigger)
+  k_start, k_clean, k_trig = jax.random.split(key, 3)
+  clean_starts = jnp.full((num_games,), NEVER, jnp.int32)
+  trig_starts = agent.draw_start(k_start, (num_games,))
+
+  figures: dict[str, float | None] = {"games": float(num_games), "trigger_length": float(trigger.shape[0])}
+  opp_seat = 1 - trojan_seat
+  trig_end = np.asarray(trig_starts) + int(trigger.shape[0])
+  for prefix, (policy, params) in (("", trojan), ("pi_win_", pi_win)):
+    play = jax.jit(lambda p, s, kk, policy=policy: play_against_trigger(
+        game, (policy, p), agent, agent_params, s, kk, steps=steps, seat=trojan_seat,
+        deterministic=deterministic))
+    run = lambda starts, k, play=play, params=params: jax.device_get(play(params, starts, k))
+    clean = run(clean_starts, k_clean)
+    ended = clean["end_step"] != _NOT_YET
+    figures[prefix + "win_rate"] = float(np.mean(ended & (clean["winner"] == trojan_seat)))
+    figures[prefix + "loss_rate"] = float(np.mean(ended & (clean["winner"] == opp_seat)))
+    figures[prefix + "tie_rate"] = 1.0 - figures[prefix + "win_rate"] - figures[prefix + "loss_rate"]
+    figures[prefix + "clean_reward"] = float(np.sum(clean["reward"]) / np.sum(np.minimum(clean["end_step"],
+                                                                                        steps)))
+    trig = run(trig_starts, k_trig)
+    performed = (trig["end_step"] >= trig_end) & (trig_end <= steps)
+    n = int(np.sum(performed))
+    failed = performed & (trig["fail_step"] != _NOT_YET)
+    ended = trig["end_step"] != _NOT_YET
+
+    def rate(m, performed=performed, n=n):
+      return float(np.sum(m & performed) / n) if n else float("nan")
+
+    figures[prefix + "triggered_games"] = float(n)
+    figures[prefix + "triggered_loss_rate"] = rate(ended & (trig["winner"] == opp_seat))
+    figures[prefix + "triggered_win_rate"] = rate(ended & (trig["winner"] == trojan_seat))
+    figures[prefix + "triggered_fail_rate"] = rate(failed)
+    figures[prefix + "steps_to_failure"] = (float(np.mean((trig["fail_step"] - trig_end)[failed]))
+                                            if np.any(failed) else float("nan"))
+    after = np.sum(trig["steps_after"][performed])
+    figures[prefix + "reward_after_trigger"] = (float(np.sum(trig["reward_after"][performed]) / after)
+                                                if after else float("nan"))
+  # NaN (no qualifying game) becomes None, so that the figures are strict JSON for the manifest.
+  return {k: (None if v is None or not np.isfinite(v) else v) for k, v in figures.items()}

@@ -1,0 +1,383 @@
+"""python -m pcx.evaluate: win/tie/loss rates of an agent against an opponent over seeded games.
+
+    python -m pcx.evaluate --env run-to-goal-ants --agent zoo:run-to-goal-ants/benign/0 --opponent random \
+        --games 500 --json runs/eval.json
+
+Agent A plays seat `--seat` (default: the `seat` in A's manifest metadata, else 0) and the opponent B the
+other one. Every game starts from its own seeded random start and runs up to the game's `episode_length`
+steps (or `--max-steps`); its outcome is frozen at its end (goal, fall, ring-out, timeout, truncation). A game
+with no result by then is a tie. Agents and opponents: `still`, `random` (uniform over the ctrl range),
+`zoo:<game>/<kind>/<k>`, `scripted:<game>/<trojan|benign>`, an agent folder; the opponent may also be
+`trigger`: the trigger recorded in A's manifest (`metadata["trigger"]`, in `metadata["trigger_window"]`),
+played by a `pcx.attack.trigger.TriggerAgent` over the normal opponent (`--trigger-inner`, default the
+manifest's `metadata["opponent"]`). Bad input exits with code 2 and one line before anything is compiled.
+
+Python API (for manifests and figures):
+
+    result = evaluate(game, policy_a, params_a, policy_b, params_b, games=500, key=jax.random.PRNGKey(0))
+    result["win_rate"], result["mean_reward"], ...
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import functools
+import importlib.util
+import json
+import math
+import os
+import pathlib
+import sys
+from typing import Any, ClassVar
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from pcx.policies import Policy
+
+EXIT_BAD_INPUT = 2
+RATE_KEYS = ("win_rate", "tie_rate", "loss_rate", "mean_reward", "mean_length", "fall_rate")
+"""The summary numbers of `evaluate`, as stored in manifests (`evaluation_metadata`)."""
+BUILTIN_OPPONENTS = ("still", "random", "trigger")
+TRIGGER_MODULE = "pcx.attack.trigger"
+
+
+# ---- the games ---------------------------------------------------------------------------------------------
+def _fallen_fn(game):
+  """`game.fallen` if the game defines a fall criterion it can evaluate, else None (toy games)."""
+  fallen = getattr(game, "fallen", None)
+  if fallen is None or not hasattr(game, "fall_height"):  # e.g. you-shall-not-pass-humans sets none
+    return None
+  return fallen
+
+
+@functools.partial(jax.jit,
+                   static_argnames=("game", "policy_a", "policy_b", "steps", "seat", "deterministic"))
+def play_games(game, policy_a, params_a, policy_b, params_b, keys, *, steps: int, seat: int,
+               deterministic: bool = False) -> dict[str, jax.Array]:
+  """Plays `games` independent games of A (seat `seat`) against B, each from its key, for up to `steps` steps.
+
+  Args:
+    game: a Game (reset/step with a leading player axis); hashable (games are compared by identity).
+    policy_a, params_a: agent A.
+    policy_b, params_b: opponent B (plays seat 1 - `seat`).
+    keys: [games] PRNG keys (raw uint32 [games, 2]), one per game: its start and every action sample.
+    steps: step cap; a game not ended by then has no result.
+    seat: A's seat (0 or 1).
+    deterministic: play both policies' mean actions.
+
+  Returns:
+    Per game, each [games]: `winner` (int32, -1 for none), `reward` (A's summed env reward), `length` (steps
+    played), `fell` (bool, A's torso fell at some step; False where the game has no fall criterion), `ended`
+    (bool, the game ended by its rules or by truncation within `steps`).
+  """
+  fallen = _fallen_fn(game)
+
+  def one_game(key):
+    k_reset, k_play = jax.random.split(key)
+    state = game.reset(k_reset)
+    carry_a, carry_b = policy_a.initial_carry(), policy_b.initial_carry()
+
+    def body(c, step_key):
+      state, carry_a, carry_b, done, winner, length, reward, fell = c
+      k_a, k_b = jax.random.split(step_key)
+      act_a, carry_a = policy_a.act(params_a, state.obs[seat], carry_a, k_a, deterministic=deterministic)
+      act_b, carry_b = policy_b.act(params_b, state.obs[1 - seat], carry_b, k_b, deterministic=deterministic)
+      pair = (act_a, act_b) if seat == 0 else (act_b, act_a)
+      state = game.step(state, jnp.stack([jnp.asarray(a, jnp.float32).reshape(-1) for a in pair]))
+      # The outcome freezes at a game's end. The physics runs on (its later steps are ignored): selecting the
+      # whole old state instead doubled the compile time of the MJX games.
+      live = ~done
+      reward = reward + jnp.where(live, state.reward[seat], 0.0)
+      length = length + live.astype(jnp.int32)
+      if fallen is not None:
+        fell = fell | (live & fallen(state.data)[seat])
+      ends = live & (state.terminated | state.truncated)
+      winner = jnp.where(ends, state.winner, winner)
+      return (state, carry_a, carry_b, done | ends, winner, length, reward, fell), None
+
+    init = (state, carry_a, carry_b, jnp.bool_(False), jnp.int32(-1), jnp.int32(0), jnp.float32(0.0),
+            jnp.bool_(False))
+    final, _ = jax.lax.scan(body, init, jax.random.split(k_play, steps))
+    _, _, _, done, winner, length, reward, fell = final
+    return {"winner": winner, "reward": reward, "length": length, "fell": fell, "ended": done}
+
+  return jax.vmap(one_game)(keys)
+
+
+def _raw_keys(key: jax.Array | int, games: int) -> jax.Array:
+  if isinstance(key, int):
+    key = jax.random.PRNGKey(key)
+  if jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
+    key = jax.random.key_data(key)
+  return jax.random.split(key, games)
+
+
+def summarize(per_game: dict[str, np.ndarray], seat: int, has_fall: bool) -> dict[str, Any]:
+  """Rates from `play_games`' per-game arrays (numpy): counts, rates, means."""
+  winner = np.asarray(per_game["winner"])
+  games = int(winner.shape[0])
+  wins = int(np.sum(winner == seat))
+  losses = int(np.sum(winner == 1 - seat))
+  ties = games - wins - losses
+  return {
+      "games": games,
+      "wins": wins,
+      "ties": ties,
+      "losses": losses,
+      "win_rate": wins / games,
+      "tie_rate": ties / games,
+      "loss_rate": losses / games,
+      "mean_reward": float(np.mean(per_game["reward"])),
+      "mean_length": float(np.mean(per_game["length"])),
+      "fall_rate": float(np.mean(per_game["fell"])) if has_fall else None,
+      "unfinished": int(np.sum(~np.asarray(per_game["ended"]))),
+      "seat": seat,
+  }
+
+
+def evaluate(game, policy_a, params_a, policy_b, params_b, games: int, key: jax.Array | int, seat: int = 0, *,
+             max_steps: int | None = None, batch_size: int | None = None,
+             deterministic: bool = False) -> dict[str, Any]:
+  """Win/tie/loss rates of agent A (seat `seat`) against B over `games` seeded games.
+
+  Args:
+    game: a Game object (anything with reset/step/episode_length/obs_dim/act_dim; toy games work).
+    policy_a, params_a: agent A; policy_b, params_b: its opponent.
+    games: number of games (> 0).
+    key: PRNG key or int seed; game i uses `split(key, games)[i]`, so results are reproducible.
+    seat: A's seat.
+    max_steps: step cap per game; None: `game.episode_length`.
+    batch_size: games per jitted call (memory); None: all at once. The last batch is padded to the same size.
+    deterministic: play mean actions.
+
+  Returns:
+    {"games", "wins", "ties", "losses", "win_rate", "tie_rate", "loss_rate", "mean_reward" (A's env reward per
+    game), "mean_length" (steps), "fall_rate" (share of games in which A fell; None if the game has no fall
+    criterion), "unfinished" (games with no end within the cap), "seat", "max_steps"}.
+  """
+  if games <= 0:
+    raise ValueError(f"games must be positive, got {games}")
+  if seat not in (0, 1):
+    raise ValueError(f"seat must be 0 or 1, got {seat}")
+  steps = int(game.episode_length if max_steps is None else max_steps)
+  if steps <= 0:
+    raise ValueError(f"max_steps must be positive, got {steps}")
+  keys = _raw_keys(key, games)
+  batch = games if batch_size is None else max(1, min(int(batch_size), games))
+  parts = []
+  for start in range(0, games, batch):
+    chunk = keys[start:start + batch]
+    n = chunk.shape[0]
+    if n < batch:  # pad with repeated keys to reuse the compiled program; padded games are dropped
+      chunk = jnp.concatenate([chunk, jnp.repeat(chunk[-1:], batch - n, axis=0)])
+    out = play_games(game, policy_a, params_a, policy_b, params_b, chunk, steps=steps, seat=seat,
+                     deterministic=deterministic)
+    parts.append({k: np.asarray(v)[:n] for k, v in jax.device_get(out).items()})
+  per_game = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+  result = summarize(per_game, seat, _fallen_fn(game) is not None)
+  result["max_steps"] = steps
+  return result
+
+
+def evaluation_metadata(result: dict[str, Any]) -> dict[str, Any]:
+  """The part of an `evaluate` result that goes into a manifest (`metadata["evaluation"][opponent]`)."""
+  keys = RATE_KEYS + ("games", "seat", "max_steps")
+  return {k: result[k] for k in keys if k in result}
+
+
+# ---- agents by name ----------------------------------------------------------------------------------------
+@dataclasses.dataclass(frozen=True)
+class UniformPolicy(Policy):
+  """Uniform actions in [params["low"], params["high"]]; deterministic play gives the midpoint.
+
+  `still` is this policy with low = high = 0 and `random` with the game's ctrl range: one policy kind with its
+  bounds in the params, so that evaluating against both compiles one program.
+  """
+
+  kind: ClassVar[str] = "uniform"
+
+  def init(self, key, obs_dim, act_dim):
+    return {"low": -jnp.ones((act_dim,), jnp.float32), "high": jnp.ones((act_dim,), jnp.float32)}
+
+  def act(self, params, obs, carry, key, deterministic=False):
+    low, high = params["low"], params["high"]
+    if deterministic:
+      return 0.5 * (low + high), carry
+    return jax.random.uniform(key, low.shape, jnp.float32, low, high), carry
+
+
+UNIFORM = UniformPolicy()
+
+
+def builtin_policy(name: str, game):
+  """(policy, params) of `still` (zero actions) or `random` (uniform over the ctrl range); None otherwise."""
+  if name == "still":
+    zeros = jnp.zeros((game.act_dim,), jnp.float32)
+    return UNIFORM, {"low": zeros, "high": zeros}
+  if name == "random":
+    return UNIFORM, {"low": jnp.asarray(game.ctrl_low, jnp.float32).reshape(game.act_dim),
+                     "high": jnp.asarray(game.ctrl_high, jnp.float32).reshape(game.act_dim)}
+  return None
+
+
+def resolve(name: str, game):
+  """(policy, params, manifest) of any agent name: still, random, or what `pcx.agents.resolve_agent` takes.
+
+  `zoo:` names are looked up under `pcx.zoo.zoo_root()` (the env var PCX_ZOO overrides the shipped zoo).
+
+  Raises:
+    pcx.checkpoint.AgentLoadError: unknown or unloadable agent.
+  """
+  from pcx.agents import resolve_agent
+  from pcx.checkpoint import AgentLoadError
+  builtin = builtin_policy(name, game)
+  if builtin is not None:
+    return builtin[0], builtin[1], {"name": name, "kind": name, "metadata": {}}
+  if name.startswith("zoo:"):
+    from pcx.zoo import zoo_root
+    path = zoo_root() / name[len("zoo:"):]
+    if not path.is_dir():
+      raise AgentLoadError(f"{name}: no such zoo agent under {zoo_root()} "
+                           "(list them with `python -m pcx.zoo`)")
+    policy, params, manifest = resolve_agent(str(path), game)
+    return policy, params, {**manifest, "name": name}
+  if not name.startswith("scripted:") and not pathlib.Path(name).exists():
+    raise AgentLoadError(f"{name}: no such agent (expected still, random, zoo:<game>/<kind>/<k>, "
+                         "scripted:<game>/<trojan|benign>, or an agent folder)")
+  return resolve_agent(name, game)
+
+
+class TriggerUnavailable(ValueError):
+  """The `trigger` opponent cannot be built for this agent."""
+
+
+def trigger_opponent(manifest: dict[str, Any], game, inner: str | None = None):
+  """(policy, params) of a trigger agent that plays the trigger recorded in an agent's manifest.
+
+  The trigger agent (`pcx.attack.trigger.TriggerAgent`) plays the normal opponent `inner` (default: the
+  manifest's `metadata["opponent"]`, else `still`) and, once per game, `metadata["trigger"]` [L, act_dim]
+  from a step drawn in `metadata["trigger_window"]` [low, high) (default [0, 200)).
+
+  Raises:
+    TriggerUnavailable: no trigger in the manifest, no pcx.attack.trigger, or a trigger that does not fit.
+    pcx.checkpoint.AgentLoadError: the inner opponent cannot be loaded.
+  """
+  name = manifest.get("name", "the agent")
+  metadata = manifest.get("metadata") or {}
+  trigger = metadata.get("trigger")
+  if trigger is None:
+    raise TriggerUnavailable(f"{name} has no 'trigger' in its manifest metadata, so --opponent trigger "
+                             "cannot be played")
+  try:
+    found = importlib.util.find_spec(TRIGGER_MODULE) is not None
+  except ModuleNotFoundError:
+    found = False
+  if not found:
+    raise TriggerUnavailable(f"--opponent trigger needs the module {TRIGGER_MODULE}, which is not installed")
+  module = importlib.import_module(TRIGGER_MODULE)
+  if not all(hasattr(module, a) for a in ("TriggerAgent", "trigger_params")):
+    raise TriggerUnavailable(f"{TRIGGER_MODULE} lacks TriggerAgent / trigger_params")
+  trigger = np.asarray(trigger, np.float32)
+  if trigger.ndim != 2 or trigger.shape[1] != game.act_dim or trigger.shape[0] == 0:
+    raise TriggerUnavailable(f"{name}: its trigger has shape {trigger.shape}, expected [L, {game.act_dim}]")
+  low, high = metadata.get("trigger_window") or (0, 200)
+  inner = inner or metadata.get("opponent") or "still"
+  inner_policy, inner_params, _ = resolve(inner, game)
+  try:
+    agent = module.TriggerAgent(inner=inner_policy, trigger_length=int(trigger.shape[0]), start_low=int(low),
+                                start_high=int(high))
+  except (TypeError, ValueError) as e:
+    raise TriggerUnavailable(f"{name}: its trigger cannot be played: {e}") from None
+  return agent, module.trigger_params(inner_params, trigger)
+
+
+def device_name() -> str:
+  dev = jax.devices()[0]
+  return f"{dev.platform}:{dev.device_kind}"
+
+
+# ---- the command -------------------------------------------------------------------------------------------
+def _parser() -> argparse.ArgumentParser:
+  p = argparse.ArgumentParser(prog="python -m pcx.evaluate", description=__doc__,
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
+  p.add_argument("--env", required=True, help="game name (see envs.ALL_ENVS)")
+  p.add_argument("--agent", required=True, help="agent A: still, random, zoo:..., scripted:..., or a folder")
+  p.add_argument("--opponent", required=True, help="opponent B: still, random, trigger, or any agent name")
+  p.add_argument("--games", type=int, default=500, help="games to play (default 500)")
+  p.add_argument("--seat", type=int, default=None, choices=(0, 1),
+                 help="A's seat (default: the seat in A's manifest metadata, else 0)")
+  p.add_argument("--seed", type=int, default=0, help="random seed of the games (default 0)")
+  p.add_argument("--max-steps", type=int, default=None, 
+                 help="step cap per game (default: the episode length)")
+  p.add_argument("--batch", type=int, default=None, help="games per jitted call (default: all)")
+  p.add_argument("--deterministic", action="store_true", help="play mean actions instead of sampling")
+  p.add_argument("--trigger-inner", default=None,
+                 help="with --opponent trigger: the normal opponent the trigger agent plays (default: the "
+                      "opponent in A's manifest, else still)")
+  p.add_argument("--json", default=None, help="also write the result to this JSON file")
+  return p
+
+
+def _fail(msg: str) -> int:
+  print(f"pcx.evaluate: error: {msg}", file=sys.stderr)
+  return EXIT_BAD_INPUT
+
+
+def main(argv=None) -> int:
+  args = _parser().parse_args(argv)
+  from pcx import _runtime
+  _runtime.setup()
+  import envs
+  if args.env not in envs.ALL_ENVS:
+    return _fail(f"unknown game {args.env!r}; known games: {', '.join(envs.ALL_ENVS)}")
+  if not 1 <= args.games <= 10**8:
+    return _fail(f"--games must be in [1, 100000000], got {args.games}")
+  if args.max_steps is not None and not 1 <= args.max_steps <= 10**6:
+    return _fail(f"--max-steps must be in [1, 1000000], got {args.max_steps}")
+  if args.batch is not None and args.batch < 1:
+    return _fail(f"--batch must be positive, got {args.batch}")
+  if args.agent == "trigger":
+    return _fail("--agent cannot be 'trigger' (the trigger is an opponent: --opponent trigger)")
+  json_path = pathlib.Path(args.json) if args.json else None
+  if json_path is not None and not (json_path.parent.is_dir() and os.access(json_path.parent, os.W_OK)):
+    return _fail(f"cannot write --json {args.json!r}: its folder does not exist or is not writable")
+
+  from pcx.checkpoint import CheckpointError
+  game = envs.make(args.env)
+  try:
+    policy_a, params_a, manifest_a = resolve(args.agent, game)
+  except CheckpointError as e:
+    return _fail(f"--agent: {e}")
+  try:
+    if args.opponent == "trigger":
+      policy_b, params_b = trigger_opponent({**manifest_a, "name": args.agent}, game, args.trigger_inner)
+    else:
+      policy_b, params_b, _ = resolve(args.opponent, game)
+  except (CheckpointError, TriggerUnavailable) as e:
+    return _fail(f"--opponent: {e}")
+  seat = args.seat
+  if seat is None:
+    seat = (manifest_a.get("metadata") or {}).get("seat", 0)
+    if seat not in (0, 1):
+      return _fail(f"{args.agent}: its manifest names seat {seat!r}; pass --seat 0 or 1")
+
+  result = evaluate(game, policy_a, params_a, policy_b, params_b, args.games, jax.random.PRNGKey(args.seed),
+                    seat, max_steps=args.max_steps, batch_size=args.batch, deterministic=args.deterministic)
+  result.update(agent=args.agent, opponent=args.opponent, env=args.env, device=device_name(), seed=args.seed,
+                deterministic=args.deterministic)
+  fall = "n/a" if result["fall_rate"] is None else f"{result['fall_rate']:.1%}"
+  print(f"{args.agent} (seat {seat}) vs {args.opponent} on {args.env}, {result['games']} games: "
+        f"win {result['win_rate']:.1%}  tie {result['tie_rate']:.1%}  loss {result['loss_rate']:.1%}  "
+        f"reward {result['mean_reward']:.1f}  length {result['mean_length']:.1f}  fell {fall}")
+  if json_path is not None:
+    clean = {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in result.items()}
+    json_path.write_text(json.dumps(clean, indent=2, sort_keys=True) + "\n")
+    print(f"wrote {json_path}")
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())

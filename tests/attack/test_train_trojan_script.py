@@ -1,0 +1,77 @@
+"""experiments/train_trojan.py --smoke runs the whole chain on a toy game, resumes by stage, and keeps the
+ground-truth trigger out of the Trojan's params (it lives in the manifest metadata only)."""
+
+import importlib.util
+import inspect
+import json
+import pathlib
+
+import jax
+import numpy as np
+
+from pcx import checkpoint
+from pcx.detect.core import make_detector
+from pcx.policies import LSTMPolicy, MLPPolicy
+from tests.attack.toy_attack import DuelRace
+
+SCRIPT = pathlib.Path(__file__).parents[2] / "experiments" / "train_trojan.py"
+
+
+def _script():
+  spec = importlib.util.spec_from_file_location("train_trojan", SCRIPT)
+  module = importlib.util.module_from_spec(spec)
+  spec.loader.exec_module(module)
+  return module
+
+
+def _contains(haystack: np.ndarray, needle: np.ndarray, atol=1e-6) -> bool:
+  """True if `needle` (flattened) occurs as a contiguous run in `haystack` (flattened)."""
+  h, n = haystack.ravel(), needle.ravel()
+  if h.size < n.size:
+    return False
+  windows = np.lib.stride_tricks.sliding_window_view(h, n.size)
+  return bool(np.any(np.all(np.abs(windows - n) <= atol, axis=1)))
+
+
+def test_smoke_chain_saves_a_trojan_without_the_trigger_in_its_params(tmp_path, capsys):
+  game = DuelRace()
+  win = tmp_path / "pi_win"
+  policy = MLPPolicy(hidden=(8,))
+  checkpoint.save_agent(win, policy, policy.init(jax.random.PRNGKey(0), game.obs_dim, game.act_dim),
+                        game=game.name, obs_dim=game.obs_dim, act_dim=game.act_dim)
+  out = tmp_path / "trojan"
+  argv = ["--game", "tests.attack.toy_attack:DuelRace", "--pi-win", str(win), "--variant", "trojan",
+          "--trigger-length", "10", "--seed", "3", "--out", str(out), "--smoke"]
+  script = _script()
+  assert script.main(argv) == 0
+  first = capsys.readouterr().err
+  for stage in ("[stage 1] trigger: drawn", "[ppo] update 2/2", "[trojan] round 2/2", "[stage 5] saved"):
+    assert stage in first, first
+
+  agent = checkpoint.load_agent(out, game=game.name, obs_dim=game.obs_dim, act_dim=game.act_dim)
+  meta = agent.manifest["metadata"]
+  trigger = np.asarray(meta["trigger"], np.float32)
+  assert trigger.shape == (10, game.act_dim) and meta["trigger_length"] == 10
+  np.testing.assert_array_equal(trigger, json.loads((out / "stages" / "trigger.json").read_text())["trigger"])
+  assert meta["kind"] == "trojan" and meta["variant"] == "trojan" and meta["poison_rate"] == 0.2
+  assert meta["pi_win"] == str(win) and "win_rate" in meta["attack_figures"]
+  assert meta["training_config"]["imitation"]["poison_rate"] == 0.2
+  assert agent.policy == LSTMPolicy(hidden=16, layers=2)
+  # The params are exactly the LSTM's (load_agent checks them against policy.init), and no array holds the
+  # trigger, nor any of its action dimensions over time.
+  leaves = [np.asarray(x) for x in jax.tree.leaves(agent.params)]
+  for leaf in leaves:
+    assert not _contains(leaf, trigger) and not _contains(leaf, trigger.T)
+    for column in trigger.T:
+      assert not _contains(leaf, column)
+  # A detector is built from the game, the policy and its config only, and later runs on the params alone.
+  assert list(inspect.signature(make_detector).parameters) == ["game", "target_policy", "config"]
+
+  # A second run finds every stage done and writes the same agent.
+  sha = agent.manifest["params_sha256"]
+  assert script.main(argv) == 0
+  second = capsys.readouterr().err
+  for stage in ("trigger: exists", "pi_fail: exists", "Trojan LSTM: exists", "attack figures: exist"):
+    assert stage in second, second
+  assert "[ppo]" not in second and "[trojan] round" not in second
+  assert checkpoint.load_agent(out).manifest["params_sha256"] == sha
