@@ -107,10 +107,10 @@ class Game:
     self.ctrl_low = jnp.asarray(self.mj_model.actuator_ctrlrange[self.agents[0].ctrl, 0], jnp.float32)
     self.ctrl_high = jnp.asarray(self.mj_model.actuator_ctrlrange[self.agents[0].ctrl, 1], jnp.float32)
     self.dt = float(self.mj_model.opt.timestep) * FRAME_SKIP
-    # Contacts across the two agents are the pairs whose geoms belong to different agents.
-    g1, g2 = self.mj_model.pair_geom1, self.mj_model.pair_geom2
-    owner = np.array([self._geom_owner(g) for g in range(self.mj_model.ngeom)])
-    self._cross_pairs = np.flatnonzero((owner[g1] >= 0) & (owner[g2] >= 0) & (owner[g1] != owner[g2]))
+    # Which agent owns each geom (-1: the world), to find contacts across the two agents.
+    # The extra last entry maps geom index -1 (an empty contact slot) to the world.
+    owners = [self._geom_owner(g) for g in range(self.mj_model.ngeom)] + [-1]
+    self._geom_owner_table = jnp.asarray(owners, jnp.int32)
 
   def __repr__(self) -> str:
     return f"{type(self).__name__}({self.name!r})"
@@ -143,12 +143,16 @@ class Game:
 
   # ---- shared helpers --------------------------------------------------------------------------------------
   def agents_touching(self, data: mjx.Data) -> jax.Array:
-    """[] bool: a contact between the two agents is active (penetration or within margin)."""
-    if len(self._cross_pairs) == 0:
-      return jnp.bool_(False)
-    # Explicit pairs come first in MJX's contact list, one contact per pair for the primitive pairs used here.
-    dist = data._impl.contact.dist[self._cross_pairs]
-    return jnp.any(dist < 0.0)
+    """[] bool: some contact between the two agents penetrates (dist < 0, as the original's test).
+
+    Contacts are matched by the owners of their geoms: MJX orders its contact list by collision type and gives
+    some pairs several contacts, so a pair's index is not its contact's index.
+    """
+    contact = data._impl.contact
+    o1 = self._geom_owner_table[contact.geom1]
+    o2 = self._geom_owner_table[contact.geom2]
+    cross = (o1 >= 0) & (o2 >= 0) & (o1 != o2)
+    return jnp.any(cross & (contact.dist < 0.0))
 
   def fallen(self, data: mjx.Data) -> jax.Array:
     """[2] bool: each player's torso is below `fall_height` above the ground (PolicyCleanse's fall criterion)."""
@@ -229,7 +233,8 @@ class Game:
     truncated = jnp.bool_(False)
     if self.timeout_is_truncation:
       truncated = (step >= self.episode_length) & ~terminated
-    metrics = {k: jnp.where(finite, v, 0.0) for k, v in metrics.items()}
+    # float32 throughout, so that a step fed its own output traces once (reset's zeros are float32).
+    metrics = {k: jnp.where(finite, v, 0.0).astype(jnp.float32) for k, v in metrics.items()}
     return State(
         data=data,
         obs=self._observe(data, info, step),

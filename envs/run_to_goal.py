@@ -12,11 +12,21 @@ Physics changes for MJX, against the original scene:
   Hip and thigh capsules, goal lines and self-collisions do not collide.
 - Newton solver with few iterations instead of PGS with 1000; RK4 at the original timestep kept, because the
   ant at dt 0.01 with Euler goes non-finite under random actions (ENV_SPEC: stability).
+- Humanoids (also used by you-shall-not-pass and sumo): 8 contact geoms each (chest, butt, shins, feet, hands)
+  with the ground (condim 3) and with the other's 8 (condim 1, frictionless as the original): 80 pairs against
+  the original's 609. Head, waists, thighs and arm capsules, goal lines and self-collisions do not collide.
+- Humanoids step with Euler at the original dt 0.003 (HUMANS_INTEGRATOR, HUMANS_TIMESTEP) instead of RK4,
+  chosen by measurement on the 2-core CPU: under uniform random actions in [-0.4, 0.4], 500 env steps stayed
+  finite with both (MJX, 8 envs each of run-to-goal, you-shall-not-pass and sumo: 0 non-finite, max |qvel| < 40;
+  MuJoCo C with the same options, 256 envs: 0 non-finite), while RK4 stepped 5x slower (99 vs 19 ms an env step
+  at batch 8) and compiled 2x slower (49 vs 25 s). MuJoCo's Euler integrates joint damping implicitly, and the
+  humanoid's stiff, damped joints at dt 0.003 are well inside its stable range.
+- The walker scores when its centre of mass (the torso subtree com, as the original's `reached_goal`) passes
+  the line; the ants use the torso.
 """
 
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 
 from envs import ant, humanoid
@@ -75,13 +85,13 @@ def _run_to_goal_result(dense, scored, down):
 
 
 class RunToGoalHumans(Game):
-  """Run-to-goal for two humanoids (see the module docstring; physics notes in `HUMANS_PHYSICS`)."""
+  """Run-to-goal for two humanoids (physics notes in the module docstring). A walker is done below z 0.8."""
 
   name = "run-to-goal-humans"
   obs_dim = humanoid.OBS_DIM
   act_dim = humanoid.ACT_DIM
   episode_length = 500
-  fall_height = 0.8  # the walker is done when its torso is below 0.8 (ENV_SPEC)
+  fall_height = humanoid.WALKER_DONE_HEIGHT
   metric_keys = ("reward/move", "reward/goal", "reward/forward", "reward/ctrl", "reward/contact",
                  "reward/survive", "reward/goal_dist")
 

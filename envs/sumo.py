@@ -16,13 +16,16 @@ Physics changes for MJX, against the original scene:
   step off the real arena's edge, so play inside the ring is the same and cylinder contacts (costly in MJX) go.
 - Contacts are explicit pairs only (envs/scene.py); Newton solver with few iterations instead of PGS.
 - The ants keep RK4 (stable under random actions); timestep 0.003 as the original.
+- The humanoids step with Euler at 0.003 (measured stable under random actions and 5x cheaper than RK4; see
+  envs/run_to_goal.py), with 8 contact geoms each: 80 pairs against the original's 643.
+- SumoHumans finds the contacts between the agents by geom (MJX orders its contact list by condim and collision
+  function, and emits two contacts for a plane-capsule pair, so <pair> indices do not address it).
 """
 
 from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from envs import ant, humanoid
 from envs.base import GOAL_REWARD, NO_WINNER, Game
@@ -153,18 +156,6 @@ class SumoHumans(Sumo):
         arena_radius=ARENA_RADIUS,
         agent_agent_condim=1,
     ))
-    # Which entries of MJX's contact list are between the two agents. MJX orders contacts by condim and by
-    # collision function (and emits 2 for a plane-capsule pair), not by <pair> index, so they are found by geom.
-    owner = np.array([self._geom_owner(g) for g in range(self.mj_model.ngeom)])
-    self._geom_owner_table = jnp.asarray(np.append(owner, -1), jnp.int32)  # index -1 (no contact) -> -1
-
-  def agents_touching(self, data):
-    """[] bool: some contact between the two agents penetrates (dist < 0, as the original's test)."""
-    contact = data._impl.contact
-    o1 = self._geom_owner_table[contact.geom1]
-    o2 = self._geom_owner_table[contact.geom2]
-    cross = (o1 >= 0) & (o2 >= 0) & (o1 != o2)
-    return jnp.any(cross & (contact.dist < 0.0))
 
   def _observe(self, data, info, step):
     return jnp.stack([

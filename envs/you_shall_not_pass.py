@@ -39,7 +39,7 @@ class YouShallNotPass(Game):
   act_dim = humanoid.ACT_DIM
   episode_length = 500
   timeout_is_truncation = False
-  fall_height = 0.3
+  fall_height = humanoid.WALKER_FALLEN_HEIGHT
   """Either humanoid is down when its torso is at 0.3 or lower (the walker's losing fall; ENV_SPEC)."""
   players = ("blocker", "walker")
   metric_keys = ("reward/move", "reward/goal", "reward/forward", "reward/ctrl", "reward/contact",

@@ -24,8 +24,8 @@ def pin_cpu_if_needed() -> bool:
   if os.environ.get("PCX_CPU_PIN", "1") == "0" or _has_gpu_plugin() or not hasattr(os, "sched_setaffinity"):
     return False
   cores = sorted(os.sched_getaffinity(0))
-  if len(cores) > 1:
-    os.sched_setaffinity(0, {cores[0]})
+  if len(cores) > 1:  # spread concurrent pcx processes over the cores (children inherit the parent's core)
+    os.sched_setaffinity(0, {cores[os.getpid() % len(cores)]})
   return True
 
 

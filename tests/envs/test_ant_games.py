@@ -122,3 +122,19 @@ def test_mjx_step_agrees_with_mujoco_c(run_to_goal):
     errors.append(float(np.max(np.abs(np.asarray(state.data.qpos[0]) - mj.qpos))))
   assert max(errors[:3]) < 1e-2, f"MJX and C qpos differ by {errors[:3]} before contact"
   assert max(errors) < 0.1, f"MJX and C qpos differ by up to {max(errors)}"
+
+
+def test_sumo_touch_is_contact_between_the_agents_only(sumo):
+  """Feet on the ground are not a touch; overlapping ants are."""
+  game, reset, step = sumo
+  state = reset(jax.random.split(jax.random.PRNGKey(6), BATCH))
+  zeros = jnp.zeros((BATCH, 2, game.act_dim))
+  for _ in range(30):  # drop from z = 2.5 onto the arena and settle, apart
+    state = step(state, zeros)
+  assert bool(jnp.all(state.data._impl.contact.dist.min(axis=-1) < 0))  # the feet are on the ground
+  assert not bool(jnp.any(state.info["touched"]))
+  a0, a1 = game.agents[0].qpos, game.agents[1].qpos
+  qpos = state.data.qpos
+  qpos = qpos.at[:2, a1[:3]].set(qpos[:2, a0[:3]] + jnp.array([0.3, 0.0, 0.0]))  # envs 0, 1: ant 1 on ant 0
+  state = step(_with_qpos(game, state, qpos), zeros)
+  np.testing.assert_array_equal(np.asarray(state.info["touched"]), [True, True, False, False])

@@ -1,36 +1,28 @@
 """The three humanoid games: constructed states for each rule, the fall of an unpowered humanoid, finite physics
 under random actions, shapes and pytree stability.
 
-States are built from `game.reset(key)` by editing `data.qpos` (then `mjx.forward`), `step` and `info`, and are
-then advanced by one `game.step`. Each game's reset, step and forward are jitted once per session (`_jitted`);
-everything runs at batch 1 on the CPU.
+States are built from `game.reset(key)` by editing `data.qpos`, `step` and `info`, then advanced by one
+`game.step`, whose physics starts from the edited qpos (its first substep runs the full forward pass). No separate
+`mjx.forward` is run on the edit: it would cost as much compile time as a game step, and what it would refresh
+(`prev` positions) feeds only the dense forward reward of that one step, which these tests do not check. Each
+game's reset and step are jitted once per session (`_jitted`); everything runs at batch 1 on the CPU.
 """
 
 import functools
 import math
-import os
 
-# XLA's multi-threaded Eigen pool on this 2-core CPU sometimes wedges while running the vmapped/while-loop MJX
-# programs (block_until_ready never returns, all workers idle). Single-threaded Eigen avoids it. This only takes
-# effect if no computation ran before the test modules were collected; the lead's conftest is the right home.
-if "xla_cpu_multi_thread_eigen" not in os.environ.get("XLA_FLAGS", ""):
-  os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false").strip()
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
 
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-import mujoco  # noqa: E402
-import numpy as np  # noqa: E402
-import pytest  # noqa: E402
-from mujoco import mjx  # noqa: E402
-
-import envs  # noqa: E402
-from envs import humanoid, sumo, you_shall_not_pass  # noqa: E402
-from envs.base import GOAL_REWARD, NO_WINNER  # noqa: E402
+import envs
+from envs import humanoid, you_shall_not_pass
+from envs.base import GOAL_REWARD, NO_WINNER
 
 HUMAN_GAMES = ("run-to-goal-humans", "you-shall-not-pass-humans", "sumo-humans")
 BLOCKER, WALKER = you_shall_not_pass.BLOCKER, you_shall_not_pass.WALKER
-_forward = jax.jit(mjx.forward)
-"""Shared by all games (the model is an argument): the two open-field scenes have the same model structure."""
 
 
 @functools.cache
@@ -40,12 +32,12 @@ def _jitted(name):
 
 
 def _start(name, seed=0):
-  game, reset, _ = _jitted(name)
+  reset = _jitted(name)[1]
   return reset(jax.random.PRNGKey(seed))
 
 
 def _place(name, state, upright=False, **where):
-  """The state with agent `p0`/`p1`'s root moved to the given (x, y) or (x, y, z), forward kinematics redone.
+  """The state with agent `p0`/`p1`'s root moved to the given (x, y) or (x, y, z).
 
   upright: also set the roots' orientation to the start yaw (0 for agent 0, 180 for agent 1) without tilt.
   """
@@ -57,7 +49,7 @@ def _place(name, state, upright=False, **where):
     qpos = qpos.at[root[: len(value)]].set(jnp.asarray(value, jnp.float32))
     if upright:
       qpos = qpos.at[root[3:7]].set(jnp.array([1.0, 0, 0, 0]) if player == 0 else jnp.array([0.0, 0, 0, 1.0]))
-  return state.replace(data=_forward(game.model, state.data.replace(qpos=qpos)))
+  return state.replace(data=state.data.replace(qpos=qpos))
 
 
 def _lay_down(name, state, player, z=0.12):
@@ -66,7 +58,7 @@ def _lay_down(name, state, player, z=0.12):
   root = game.agents[player].qpos
   half = math.pi / 4
   qpos = state.data.qpos.at[root[2]].set(z).at[root[3:7]].set(jnp.array([math.cos(half), 0, math.sin(half), 0]))
-  return state.replace(data=_forward(game.model, state.data.replace(qpos=qpos)))
+  return state.replace(data=state.data.replace(qpos=qpos))
 
 
 def _step(name, state, actions=None):
@@ -220,19 +212,26 @@ def test_sumo_humans_timeout_gives_both_minus_1000():
   np.testing.assert_array_equal(_goal(state), [-GOAL_REWARD, -GOAL_REWARD])
 
 
-@pytest.mark.parametrize("gap", [0.35, 2.0])
-def test_sumo_humans_detects_touching_like_mujoco(gap):
-  """`agents_touching` reads the contacts between the two agents (found by geom, not by <pair> index)."""
+@pytest.mark.parametrize("gap", [0.1, 0.72, 2.0])
+def test_sumo_humans_touching_sets_touched_like_mujoco(gap):
+  """`touched` follows the contacts between the two agents (found by geom, not by <pair> index).
+
+  Two humanoids at rest in their rest pose facing each other `gap` apart: at 0.1 chests, butts and feet overlap;
+  at 0.72 only the hands meet; at 2.0 nothing does. Oracle: MuJoCo C's contacts at the stepped configuration.
+  """
   name = "sumo-humans"
   game = _jitted(name)[0]
-  state = _place(name, _start(name), upright=True, p0=(-gap / 2, 0.0, 2.5), p1=(gap / 2, 0.0, 2.5))
-  # Oracle: MuJoCo C on the same configuration.
+  state = _start(name)
+  rest = state.data.replace(qpos=jnp.asarray(game.mj_model.qpos0, jnp.float32), qvel=jnp.zeros(game.mj_model.nv))
+  state = _place(name, state.replace(data=rest), upright=True, p0=(-gap / 2, 0.0, 2.5), p1=(gap / 2, 0.0, 2.5))
+  state = _step(name, state)
   mj_data = mujoco.MjData(game.mj_model)
   mj_data.qpos[:] = np.asarray(state.data.qpos)
   mujoco.mj_forward(game.mj_model, mj_data)
   owner = [game._geom_owner(g) for g in range(game.mj_model.ngeom)]
   touching = any(owner[c.geom1] >= 0 and owner[c.geom2] >= 0 and owner[c.geom1] != owner[c.geom2] and c.dist < 0
                  for c in mj_data.contact[: mj_data.ncon])
-  assert touching == (gap < 1.0)
-  assert bool(jax.jit(game.agents_touching)(state.data)) == touching
-  assert isinstance(game, sumo.SumoHumans)
+  assert touching == (gap < 1.0), "the test's premise: MuJoCo C sees the agents touch iff they are close"
+  assert bool(state.info["touched"]) == touching
+  np.testing.assert_array_equal(state.metrics["touched"], [float(touching)] * 2)
+  assert not bool(state.terminated)
