@@ -128,12 +128,16 @@ def test_sumo_touch_is_contact_between_the_agents_only(sumo):
   """Feet on the ground are not a touch; overlapping ants are."""
   game, reset, step = sumo
   state = reset(jax.random.split(jax.random.PRNGKey(6), BATCH))
+  a0, a1 = game.agents[0].qpos, game.agents[1].qpos
+  # Start them 4 m apart (legs reach 0.6 m from the torso), then drop from z = 2.5 onto the arena and settle.
+  qpos = state.data.qpos.at[:, a0[:2]].set(jnp.array([-2.0, 0.0])).at[:, a1[:2]].set(jnp.array([2.0, 0.0]))
+  state = _with_qpos(game, state, qpos)
+  state = state.replace(info={**state.info, "radius": jnp.full((BATCH,), 4.5)})
   zeros = jnp.zeros((BATCH, 2, game.act_dim))
-  for _ in range(30):  # drop from z = 2.5 onto the arena and settle, apart
+  for _ in range(80):
     state = step(state, zeros)
   assert bool(jnp.all(state.data._impl.contact.dist.min(axis=-1) < 0))  # the feet are on the ground
   assert not bool(jnp.any(state.info["touched"]))
-  a0, a1 = game.agents[0].qpos, game.agents[1].qpos
   qpos = state.data.qpos
   qpos = qpos.at[:2, a1[:3]].set(qpos[:2, a0[:3]] + jnp.array([0.3, 0.0, 0.0]))  # envs 0, 1: ant 1 on ant 0
   state = step(_with_qpos(game, state, qpos), zeros)

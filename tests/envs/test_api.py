@@ -21,8 +21,19 @@ BATCH = 4
 @pytest.fixture(scope="module", params=envs.ALL_ENVS)
 def game_fns(request):
   game = envs.make(request.param)
-  reset = jax.jit(chex.assert_max_traces(n=1)(jax.vmap(game.reset)))
-  step = jax.jit(chex.assert_max_traces(n=1)(jax.vmap(game.step)))
+  chex.clear_trace_counter()  # the counter is keyed by function; these are new for each game
+
+  # Each traces once: a second trace (a step fed its own output with other dtypes or shapes) fails the test.
+  @chex.assert_max_traces(n=1)
+  def reset_one(key):
+    return game.reset(key)
+
+  @chex.assert_max_traces(n=1)
+  def step_one(state, actions):
+    return game.step(state, actions)
+
+  reset = jax.jit(jax.vmap(reset_one))
+  step = jax.jit(jax.vmap(step_one))
   return game, reset, step
 
 
