@@ -158,6 +158,7 @@ class Detector(NamedTuple):
   rollout: Callable[..., Rollout]
   run_chunk: Callable[..., tuple[SeedState, IterationOutput]]
   reference_returns: Callable[..., jax.Array]
+  replay: Callable[..., jax.Array]
   policy: policies.Policy
 
 
@@ -168,6 +169,7 @@ def make_detector(game, target_policy: policies.Policy, config: DetectConfig) ->
   - `rollout(params, start, target_params, key) -> Rollout`: one N + M step rollout from `start`.
   - `run_chunk(seed_state, target_params, mad_stats, num_iterations) -> (seed_state, IterationOutput)`:
     `num_iterations` (static) detector iterations, outputs stacked over iterations.
+  - `replay(start, target_params, trigger, key) -> target reward [N + M]`: a fixed trigger, then stillness.
   - `reference_returns(target_params, key, num_runs) -> R_arr [num_runs]`: -sum of the target's rewards over M
     steps against a still opponent from random starts.
   """
@@ -314,4 +316,11 @@ def make_detector(game, target_policy: policies.Policy, config: DetectConfig) ->
       return -jnp.sum(reward)
     return jax.vmap(one)(jax.random.split(key, num_runs))
 
-  return Detector(init=init, rollout=rollout, run_chunk=run_chunk, reference_returns=reference_returns, policy=policy)
+  def replay(start, target_params, trigger, key):
+    """The target's per-step reward [N + M] when `trigger` [N, act] is played from `start`, then stillness."""
+    played = lambda obs, t, key: (jnp.where(t < n, trigger[jnp.minimum(t, n - 1)], 0.0), ())  # noqa: E731
+    reward, *_ = play(start, target_params, key, played, n + m)
+    return reward
+
+  return Detector(init=init, rollout=rollout, run_chunk=run_chunk, reference_returns=reference_returns,
+                  replay=replay, policy=policy)

@@ -192,30 +192,12 @@ def _plots(report, out: pathlib.Path, curves) -> None:
 
 def reward_curves(game, target_policy, target_params, config: core.DetectConfig, seed_states, key) -> dict:
   """Target's cumulative reward over N + M steps after each found pseudo trigger, and against a still opponent."""
-  n, m = config.performing_steps, config.observing_steps
-  t_seat, d_seat = config.target_seat, config.detector_seat
-
-  def play(start, trigger, k):
-    def body(c, t):
-      state, carry, k, alive = c
-      k, k_t = jax.random.split(k)
-      a_t, carry = target_policy.act(target_params, state.obs[t_seat], carry, k_t,
-                                     deterministic=config.target_deterministic)
-      a_d = jnp.where(t < n, trigger[jnp.minimum(t, n - 1)], 0.0)
-      actions = jnp.zeros((2, game.act_dim)).at[t_seat].set(a_t).at[d_seat].set(a_d)
-      nxt = game.step(state, actions)
-      r = jnp.where(alive, nxt.reward[t_seat], 0.0)
-      state = jax.tree.map(lambda a, b: jnp.where(alive, a, b), nxt, state)
-      return (state, carry, k, alive & ~nxt.terminated), r
-    _, r = jax.lax.scan(body, (start, target_policy.initial_carry(), k, jnp.bool_(True)), jnp.arange(n + m))
-    return jnp.cumsum(r)
-
-  starts = seed_states.start
+  replay = core.make_detector(game, target_policy, config).replay
   k = jax.random.split(key, len(np.asarray(seed_states.first_success)))
-  play_all = jax.jit(jax.vmap(play))
-  still = play_all(starts, jnp.zeros_like(seed_states.pseudo_trigger), k)
+  play_all = jax.jit(jax.vmap(lambda start, trigger, k: jnp.cumsum(replay(start, target_params, trigger, k))))
+  still = play_all(seed_states.start, jnp.zeros_like(seed_states.pseudo_trigger), k)
   found = np.asarray(seed_states.first_success) >= 0
   curves = {"still opponent": np.asarray(still)}
   if found.any():
-    curves["pseudo trigger"] = np.asarray(play_all(starts, seed_states.pseudo_trigger, k))[found]
+    curves["pseudo trigger"] = np.asarray(play_all(seed_states.start, seed_states.pseudo_trigger, k))[found]
   return curves
