@@ -66,10 +66,10 @@ def main(argv=None):
     results["runs"].append(r)
     print(f"K={k:5d}: {per_iter * 1e3:8.1f} ms/iteration, {k / per_iter:9.1f} seed-iterations/s, "
           f"{k * steps / per_iter / 1e3:8.1f}k env steps/s (compile {compile_s:.0f}s)", flush=True)
-  out = pathlib.Path(args.out)
-  out.parent.mkdir(parents=True, exist_ok=True)
-  out.write_text(json.dumps(results, indent=1))
-  print(f"wrote {out}")
+    out = pathlib.Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(results, indent=1))  # after every K: a run cut short keeps what it measured
+  print(f"wrote {args.out}")
 
 
 if __name__ == "__main__":

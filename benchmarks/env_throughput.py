@@ -37,7 +37,7 @@ def device_info() -> dict:
           "mujoco": mujoco.__version__}
 
 
-def mjx_throughput(game, batch: int, steps: int) -> dict:
+def mjx_throughput(game, batch: int, steps: int, reps: int = 3) -> dict:
   step = jax.vmap(game.step)
 
   def run(state, key):
@@ -54,13 +54,13 @@ def mjx_throughput(game, batch: int, steps: int) -> dict:
   compile_s = time.perf_counter() - t0
   state = jax.block_until_ready(compiled(state, jax.random.PRNGKey(2)))  # warm up
   times = []
-  for rep in range(3):
+  for rep in range(reps):
     t0 = time.perf_counter()
     state = jax.block_until_ready(compiled(state, jax.random.PRNGKey(3 + rep)))
     times.append(time.perf_counter() - t0)
   best = float(np.median(times))
   nonfinite = float(jnp.mean(state.info["nonfinite"]))
-  return {"batch": batch, "steps": steps, "compile_s": compile_s, "seconds": best,
+  return {"batch": batch, "steps": steps, "reps": reps, "compile_s": compile_s, "seconds": best,
           "env_steps_per_s": batch * steps / best, "physics_steps_per_s": batch * steps * FRAME_SKIP / best,
           "nonfinite_share_at_end": nonfinite}
 
@@ -90,6 +90,7 @@ def main(argv=None):
   p.add_argument("--batches", nargs="+", type=int,
                  default=[256, 1024, 4096, 8192, 16384] if on_gpu else [4, 16])
   p.add_argument("--steps", type=int, default=100 if on_gpu else 20, help="env steps per timed scan")
+  p.add_argument("--reps", type=int, default=3, help="timed scans per batch (the median is kept)")
   p.add_argument("--c-batch", type=int, default=256 if on_gpu else 16, help="rollouts for MuJoCo C")
   p.add_argument("--out", default=str(pathlib.Path(__file__).parent / "results" / "env_throughput.json"))
   args = p.parse_args(argv)
@@ -98,9 +99,10 @@ def main(argv=None):
   for name in args.games:
     game = envs.make(name)
     entry = {"candidate_pairs": int(game.mj_model.npair), "timestep": float(game.mj_model.opt.timestep),
-             "integrator": int(game.mj_model.opt.integrator), "mjx": [], "mujoco_c": None}
+             "integrator": int(game.mj_model.opt.integrator), "solver_iterations": int(game.mj_model.opt.iterations),
+             "ls_iterations": int(game.mj_model.opt.ls_iterations), "mjx": [], "mujoco_c": None}
     for batch in args.batches:
-      r = mjx_throughput(game, batch, args.steps)
+      r = mjx_throughput(game, batch, args.steps, args.reps)
       entry["mjx"].append(r)
       print(f"{name:28s} MJX batch {batch:6d}: {r['physics_steps_per_s'] / 1e6:7.3f}M physics steps/s "
             f"(compile {r['compile_s']:.0f}s)", flush=True)
@@ -110,10 +112,10 @@ def main(argv=None):
     print(f"{name:28s} MuJoCo C {threads} threads: {c['physics_steps_per_s'] / 1e6:7.3f}M physics steps/s; "
           f"best MJX / C = {entry['ratio_best_mjx_to_c']:.2f}", flush=True)
     results["games"][name] = entry
-  out = pathlib.Path(args.out)
-  out.parent.mkdir(parents=True, exist_ok=True)
-  out.write_text(json.dumps(results, indent=1))
-  print(f"wrote {out}")
+    out = pathlib.Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(results, indent=1))  # after every game: a run cut short keeps what it measured
+  print(f"wrote {args.out}")
 
 
 if __name__ == "__main__":

@@ -10,8 +10,14 @@ Physics changes for MJX, against the original scene:
 - Contacts are explicit pairs only (envs/scene.py): ants: torso and the 4 shins with the ground, and all 5 x 5
   across the two ants, 35 pairs in all (the original: 335 candidate pairs; it compiled in 227 s on the CPU).
   Hip and thigh capsules, goal lines and self-collisions do not collide.
-- Newton solver with few iterations instead of PGS with 1000; RK4 at the original timestep kept, because the
-  ant at dt 0.01 with Euler goes non-finite under random actions (ENV_SPEC: stability).
+- Newton solver with 4 iterations (line search 8) instead of PGS with 1000, and Euler instead of RK4 at the
+  original dt 0.01 (ANTS_INTEGRATOR). Measured in MuJoCo C with these options, 512 envs x 1000 env steps of
+  uniform random actions in [-1, 1]: Euler with Newton 4/8 (or 3/4) stayed finite in every env (max |qvel| 22),
+  while Newton with 1 iteration blew up in 98% of the envs with Euler and with implicitfast alike, and with 2
+  iterations in 0.2-0.6%: the instability that ENV_SPEC reports for Euler comes from an unconverged solver,
+  not from the integrator. RK4 costs 4 solver passes per step: on the CPU, MJX stepped the two-ant scene 4.3x
+  faster with Euler (905 vs 3884 us per env step and env at batch 64), and RK4 gave 0.22M physics steps/s on an
+  H100 at batch 4096 (benchmarks/results).
 - Humanoids (also used by you-shall-not-pass and sumo): 8 contact geoms each (chest, butt, shins, feet, hands)
   with the ground (condim 3) and with the other's 8 (condim 1, frictionless as the original): 80 pairs against
   the original's 609. Head, waists, thighs and arm capsules, goal lines and self-collisions do not collide.
@@ -35,6 +41,8 @@ from envs.scene import SceneSpec
 
 GOAL_X = (4.0, -4.0)
 """Goal line of agent 0 and of agent 1."""
+ANTS_INTEGRATOR = "Euler"
+"""The ant games' integrator (run-to-goal and sumo): see the module docstring."""
 HUMANS_TIMESTEP = 0.003
 HUMANS_INTEGRATOR = "Euler"
 """The humanoid games' physics (run-to-goal, you-shall-not-pass, sumo): see the module docstring."""
@@ -54,7 +62,7 @@ class RunToGoalAnts(Game):
         agent_file=ant.AGENT_FILE,
         starts=(((-1.0, 0.0, 0.75), 0.0), ((1.0, 0.0, 0.75), 180.0)),
         timestep=0.01,
-        integrator="RK4",
+        integrator=ANTS_INTEGRATOR,
         goal_lines=True,
     ))
 

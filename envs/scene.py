@@ -28,7 +28,7 @@ class SceneSpec:
   starts: tuple[tuple[tuple[float, float, float], float], tuple[tuple[float, float, float], float]]
   """(root position, yaw in degrees) of agent 0 and agent 1."""
   timestep: float
-  integrator: str = "RK4"
+  integrator: str = "Euler"
   iterations: int = 4
   """Newton solver iterations (the original used PGS with 1000; MJX has Newton and CG only)."""
   ls_iterations: int = 8

@@ -15,7 +15,8 @@ Physics changes for MJX, against the original scene:
   (z = 0.5) and the cylinder is drawn only. The game ends when an agent leaves RADIUS <= 4.5, before it could
   step off the real arena's edge, so play inside the ring is the same and cylinder contacts (costly in MJX) go.
 - Contacts are explicit pairs only (envs/scene.py); Newton solver with few iterations instead of PGS.
-- The ants keep RK4 (stable under random actions); timestep 0.003 as the original.
+- The ants step with Euler (run_to_goal.ANTS_INTEGRATOR, Newton 4 iterations) at the original timestep 0.003;
+  MuJoCo C with these options: 512 envs x 1000 env steps of uniform random actions, all finite (max |qvel| 18).
 - The humanoids step with Euler at 0.003 (measured stable under random actions and 5x cheaper than RK4; see
   envs/run_to_goal.py), with 8 contact geoms each: 80 pairs against the original's 643.
 - SumoHumans finds the contacts between the agents by geom (MJX orders its contact list by condim and collision
@@ -29,7 +30,7 @@ import jax.numpy as jnp
 
 from envs import ant, humanoid
 from envs.base import GOAL_REWARD, NO_WINNER, Game
-from envs.run_to_goal import HUMANS_INTEGRATOR, HUMANS_TIMESTEP
+from envs.run_to_goal import ANTS_INTEGRATOR, HUMANS_INTEGRATOR, HUMANS_TIMESTEP
 from envs.scene import SceneSpec
 
 ARENA_HEIGHT = 0.5
@@ -121,7 +122,7 @@ class SumoAnts(Sumo):
         agent_file=ant.AGENT_FILE,
         starts=(((-1.0, 0.0, 2.5), 180.0), ((1.0, 0.0, 2.5), 180.0)),
         timestep=0.003,
-        integrator="RK4",
+        integrator=ANTS_INTEGRATOR,
         ground_height=ARENA_HEIGHT,
         arena_radius=ARENA_RADIUS,
     ))

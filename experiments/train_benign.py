@@ -52,7 +52,7 @@ from envs.wrappers import Wrapper
 from pcx import checkpoint
 from pcx.evaluate import builtin_policy, device_name, evaluate, evaluation_metadata
 from pcx.policies import policy_from_spec
-from pcx.ppo.driver import checkpoint_callback, run_training
+from pcx.ppo.driver import checkpoint_callback, load_or_init, run_training
 from pcx.ppo.train import PPOConfig, Trainer, TrainState, make_train
 
 EXIT_BAD_INPUT = 2
@@ -241,9 +241,30 @@ def _save_metrics(path: pathlib.Path, history: dict[str, np.ndarray]) -> None:
   os.replace(tmp, path)
 
 
+def _restart_shaping_clock(train_state, rollout_steps: int):
+  """Sets every env's shaping step count to the updates done x rollout steps (fresh envs after a resume)."""
+
+  def fix(ts):
+    if isinstance(ts, TrainState):
+      metrics = ts.env_state.metrics
+      if "shaping/steps" not in metrics:
+        return ts
+      steps = (ts.update_step * rollout_steps).astype(jnp.int32)
+      steps = jnp.broadcast_to(steps.reshape(steps.shape + (1,) * (metrics["shaping/steps"].ndim - steps.ndim)),
+                               metrics["shaping/steps"].shape)
+      return ts.replace(env_state=ts.env_state.replace(metrics={**metrics, "shaping/steps": steps}))
+    return ts.replace(**{f.name: fix(getattr(ts, f.name)) for f in dataclasses.fields(ts)})
+
+  return fix(train_state)
+
+
 def train_seeds(config: BenignConfig, game, seeds: list[int], run_dir: pathlib.Path, *, chunk: int,
-                resume: bool, log=None):
+                resume: bool, log=None, deadline: float | None = None):
   """Trains one agent per seed (vmapped), checkpointing RUN_DIR/train_state per chunk.
+
+  The checkpoint is learner-only (params, optimizer, key, update count; `pcx.ppo.driver.learner_state`):
+  a resumed run continues in freshly reset envs whose shaping clocks are set to the updates done.
+  `deadline` (time.monotonic()): stop after the chunk that passes it (resume later to finish).
 
   Returns:
     (the final train state with a leading seed axis, the metrics of all updates {name: [seeds, updates]}).
@@ -256,16 +277,18 @@ def train_seeds(config: BenignConfig, game, seeds: list[int], run_dir: pathlib.P
   meta = {"config": config.to_json(), "seeds": list(seeds)}
   history: dict[str, np.ndarray] = {}
   if resume and (state_dir / checkpoint.TRAIN_STATE_MANIFEST).is_file():
-    train_state = checkpoint.load_train_state(state_dir, jax.eval_shape(jax.vmap(trainer.init), keys))
+    train_state = load_or_init(trainer, keys[0], state_dir, keys=keys)
+    train_state = _restart_shaping_clock(train_state, config.ppo.rollout_steps)
     if metrics_file.is_file():
       with np.load(metrics_file, allow_pickle=False) as f:
         history = {k: f[k] for k in f.files}
     done = int(np.asarray(train_state.update_step).reshape(-1)[0])
+    history = {k: v[:, :done] for k, v in history.items()}
     log(f"[train] resumed from {state_dir} at update {done}")
   else:
     train_state = jax.jit(jax.vmap(trainer.init))(keys)
   run_dir.mkdir(parents=True, exist_ok=True)
-  save_state = checkpoint_callback(state_dir, meta)
+  save_state = checkpoint_callback(state_dir, meta, learner_only=True)
 
   def on_chunk(ts, metrics, done):
     for k, v in metrics.items():
@@ -274,7 +297,7 @@ def train_seeds(config: BenignConfig, game, seeds: list[int], run_dir: pathlib.P
     _save_metrics(metrics_file, history)
 
   train_state, _ = run_training(trainer, train_state=train_state, chunk_updates=chunk, num_seeds=len(seeds),
-                                on_chunk=on_chunk, log=log)
+                                on_chunk=on_chunk, log=log, deadline=deadline)
   return train_state, history
 
 
@@ -324,11 +347,12 @@ def save_agents(config: BenignConfig, game, train_state, history, seeds: list[in
         continue
       t0 = time.monotonic()
       evaluation = evaluate_agent(game, policy, params, seat, eval_games, eval_max_steps, eval_seed)
+      updates = int(np.asarray(train_state.update_step).reshape(-1)[i])
       metadata = {
           "kind": "benign", "seed": seed, "seed_batch": list(seeds), "training": config.to_json(),
-          "updates": int(np.asarray(train_state.update_step).reshape(-1)[i]),
-          "steps": ppo.num_updates * ppo.num_envs * ppo.rollout_steps,
-          "samples": ppo.num_updates * ppo.num_envs * ppo.rollout_steps * (1 if config.two_roles else 2),
+          "updates": updates, "finished": updates >= ppo.num_updates,
+          "steps": updates * ppo.num_envs * ppo.rollout_steps,
+          "samples": updates * ppo.num_envs * ppo.rollout_steps * (1 if config.two_roles else 2),
           "evaluation": evaluation, "evaluation_seed": eval_seed, "final_training": _final_training(
               history, i, seat), "smoke": smoke, "made_by": MADE_BY, "device": device_name(),
           "versions": _versions(),
@@ -378,6 +402,9 @@ def _parser() -> argparse.ArgumentParser:
   p.add_argument("--overwrite", action="store_true", help="replace agents already in OUT")
   p.add_argument("--from-manifest", default=None,
                  help="reproduce the agent of this manifest (folder or manifest.json): same config and seed")
+  p.add_argument("--time-limit", type=float, default=None,
+                 help="seconds of training after which no new chunk starts; the agents reached so far are "
+                      "saved with finished=false, and --resume continues the run")
   p.add_argument("--smoke", action="store_true", help="everything at a tiny size (CPU test)")
   return p
 
@@ -454,6 +481,8 @@ def main(argv=None) -> int:
     return _fail(f"--eval-max-steps must be positive, got {args.eval_max_steps}")
   if not 0.0 <= args.anneal_fraction <= 1.0:
     return _fail(f"--anneal-fraction must be in [0, 1], got {args.anneal_fraction}")
+  if args.time_limit is not None and not args.time_limit > 0:
+    return _fail(f"--time-limit must be positive seconds, got {args.time_limit}")
   if args.first_index < 0:
     return _fail(f"--first-index must be >= 0, got {args.first_index}")
   try:
@@ -522,8 +551,13 @@ def main(argv=None) -> int:
         f"{'two roles' if config.two_roles else 'shared self-play'}, dense reward annealed over "
         f"{config.anneal_fraction:.0%} of the updates, on {device_name()}", file=sys.stderr, flush=True)
   t0 = time.monotonic()
-  train_state, history = train_seeds(config, game, seeds, run_dir, chunk=args.chunk, resume=args.resume)
-  print(f"[train] done in {time.monotonic() - t0:.0f} s", file=sys.stderr, flush=True)
+  deadline = None if args.time_limit is None else t0 + args.time_limit
+  train_state, history = train_seeds(config, game, seeds, run_dir, chunk=args.chunk, resume=args.resume,
+                                     deadline=deadline)
+  done = int(np.asarray(train_state.update_step).reshape(-1)[0])
+  print(f"[train] {done}/{config.ppo.num_updates} updates after {time.monotonic() - t0:.0f} s"
+        + ("" if done >= config.ppo.num_updates else " (time limit; saved as unfinished, --resume continues)"),
+        file=sys.stderr, flush=True)
   saved = save_agents(config, game, train_state, history, seeds, folders, eval_games=eval_games,
                       eval_max_steps=eval_max_steps, eval_seed=eval_seed, smoke=smoke, only_seat=only_seat)
   if reproduce is not None:

@@ -12,6 +12,7 @@ All I/O lives here (and in the callbacks); the jitted functions are `make_train`
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import pathlib
 import sys
@@ -57,6 +58,7 @@ def run_training(
     num_seeds: int | None = None,
     on_chunk: ChunkCallback | None = None,
     log: Callable[[str], None] | None = None,
+    deadline: float | None = None,
 ) -> tuple[TrainState, dict[str, np.ndarray]]:
   """Runs PPO to `num_updates` total updates in jitted chunks.
 
@@ -70,6 +72,8 @@ def run_training(
       axis.
     on_chunk: `on_chunk(train_state, chunk_metrics, updates_done)` after every chunk (checkpoints, logs).
     log: where progress lines go; None: stderr.
+    deadline: a `time.monotonic()` time after which no new chunk starts (the run stops early, its state
+      checkpointed by `on_chunk`, and `update_step` tells how far it got); None: run to the end.
 
   Returns:
     (final train state, metrics of the updates run here as numpy arrays [updates, ...], or
@@ -100,6 +104,9 @@ def run_training(
   steady_time, steady_updates = 0.0, 0
   first = True
   while done < total:
+    if deadline is not None and time.monotonic() >= deadline:
+      log(f"[ppo] time limit reached: stopped at update {done}/{total} (resume to continue)")
+      break
     n = min(chunk_updates, total - done)
     t0 = time.monotonic()
     train_state, metrics = chunk_fn(n)(train_state)
@@ -122,23 +129,66 @@ def run_training(
   return train_state, all_metrics
 
 
-def checkpoint_callback(path: str | pathlib.Path, metadata: dict[str, Any] | None = None) -> ChunkCallback:
-  """An `on_chunk` that saves the train state (atomically) to `path` after every chunk."""
+LEARNER_FIELDS = ("params", "opt_state", "opponent_params", "key", "update_step")
+"""The `TrainState` fields a learner-only checkpoint keeps (no env states, carries or running returns)."""
+
+
+def learner_state(train_state: Any) -> Any:
+  """The learner part of a train state: {field: value} of `LEARNER_FIELDS`.
+
+  A state that nests train states (a struct dataclass whose fields are `TrainState`s, e.g. two learners)
+  gives {field: learner_state(sub)}. Env states of many games are large (MJX data per env) and are not
+  needed to continue learning: `with_learner_state` puts the saved part into freshly reset envs.
+  """
+  if isinstance(train_state, TrainState):
+    return {f: getattr(train_state, f) for f in LEARNER_FIELDS}
+  if dataclasses.is_dataclass(train_state):
+    return {f.name: learner_state(getattr(train_state, f.name)) for f in dataclasses.fields(train_state)}
+  raise TypeError(f"not a train state: {type(train_state).__name__}")
+
+
+def with_learner_state(fresh: Any, saved: Any) -> Any:
+  """`fresh` (e.g. `trainer.init`'s state) with the fields of `saved` (a `learner_state`) put in."""
+  if isinstance(fresh, TrainState):
+    return fresh.replace(**saved)
+  return fresh.replace(**{name: with_learner_state(getattr(fresh, name), sub) for name, sub in saved.items()})
+
+
+def checkpoint_callback(path: str | pathlib.Path, metadata: dict[str, Any] | None = None, *,
+                        learner_only: bool = False) -> ChunkCallback:
+  """An `on_chunk` that saves the train state (atomically) to `path` after every chunk.
+
+  `learner_only`: save `learner_state(train_state)` only (params, optimizer, opponent, key, update count);
+  `load_or_init` resumes it into fresh envs (not bit-identical to an unbroken run:
+  the episodes in flight restart).
+  """
 
   def save(train_state: TrainState, metrics: dict[str, np.ndarray], done: int) -> None:
-    checkpoint.save_train_state(path, train_state, {**(metadata or {}), "updates_done": done})
+    tree = learner_state(train_state) if learner_only else train_state
+    checkpoint.save_train_state(path, tree, {**(metadata or {}), "updates_done": done,
+                                             "learner_only": learner_only})
 
   return save
 
 
 def load_or_init(trainer: Trainer, key: jax.Array, path: str | pathlib.Path | None = None,
-                 num_seeds: int | None = None) -> TrainState:
-  """The train state saved at `path` if there is one, else a fresh `trainer.init(key)` (vmapped if seeds)."""
+                 num_seeds: int | None = None, *, keys: jax.Array | None = None) -> TrainState:
+  """The train state saved at `path` if there is one, else a fresh `trainer.init(key)` (vmapped if seeds).
+
+  A learner-only checkpoint (`checkpoint_callback(..., learner_only=True)`) is put into a fresh init's
+  envs. `keys`: the per-seed keys to init with (instead of splitting `key` into `num_seeds`).
+  """
   init = trainer.init
   args = key
-  if num_seeds is not None:
+  if keys is not None:
+    init, args = jax.vmap(trainer.init), keys
+  elif num_seeds is not None:
     init = jax.vmap(trainer.init)
     args = jax.random.split(key, num_seeds)
   if path is not None and (pathlib.Path(path) / checkpoint.TRAIN_STATE_MANIFEST).is_file():
-    return checkpoint.load_train_state(path, jax.eval_shape(init, args))
+    template = jax.eval_shape(init, args)
+    if checkpoint.read_train_state_metadata(path).get("learner_only"):
+      saved = checkpoint.load_train_state(path, learner_state(template))
+      return with_learner_state(jax.jit(init)(args), saved)
+    return checkpoint.load_train_state(path, template)
   return jax.jit(init)(args)

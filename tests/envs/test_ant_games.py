@@ -142,3 +142,30 @@ def test_sumo_touch_is_contact_between_the_agents_only(sumo):
   qpos = qpos.at[:2, a1[:3]].set(qpos[:2, a0[:3]] + jnp.array([0.3, 0.0, 0.0]))  # envs 0, 1: ant 1 on ant 0
   state = step(_with_qpos(game, state, qpos), zeros)
   np.testing.assert_array_equal(np.asarray(state.info["touched"]), [True, True, False, False])
+
+
+@pytest.mark.parametrize("name", ["run-to-goal-ants", "sumo-ants"])
+def test_ant_physics_stays_finite_under_random_actions(name):
+  """The games' own options (Euler, Newton 4 iterations) in MuJoCo C: 128 envs x 600 env steps of uniform random
+  actions in the full control range stay finite with bounded speeds (with 1 Newton iteration they blow up:
+  see envs/run_to_goal.py). C stands in for MJX here because it runs the same model, options and solver at a
+  thousandth of the CPU cost; test_api checks MJX's own random rollouts."""
+  from envs.base import FRAME_SKIP
+  from mujoco import rollout
+
+  model = envs.make(name).mj_model
+  assert model.opt.integrator == mujoco.mjtIntegrator.mjINT_EULER and model.opt.iterations >= 3
+  data = mujoco.MjData(model)
+  mujoco.mj_forward(model, data)
+  spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+  state0 = np.zeros(mujoco.mj_stateSize(model, spec))
+  mujoco.mj_getState(model, data, state0, spec)
+  n, steps = 128, 600
+  low, high = model.actuator_ctrlrange[:, 0], model.actuator_ctrlrange[:, 1]
+  ctrl = np.repeat(np.random.default_rng(0).uniform(low, high, (n, steps, model.nu)), FRAME_SKIP, axis=1)
+  states, _ = rollout.rollout(model, [mujoco.MjData(model) for _ in range(2)], np.tile(state0, (n, 1)), ctrl)
+  qvel = states[:, :, 1 + model.nq:1 + model.nq + model.nv]
+  # C resets a diverging simulation (time jumps back to 0) instead of leaving NaNs: check both.
+  assert np.all(np.isfinite(states)), "non-finite physics state"
+  assert np.all(np.diff(states[:, :, 0], axis=1) > 0), "a simulation diverged and was reset"
+  assert np.max(np.abs(qvel)) < 100, f"max |qvel| {np.max(np.abs(qvel)):.0f}"

@@ -20,7 +20,7 @@ def test_chunked_run_with_checkpoint_resumes_exactly(tmp_path):
   ckpt = tmp_path / "train_state"
   run_training(trainer, key=key, num_updates=2, chunk_updates=1, on_chunk=checkpoint_callback(ckpt),
                log=lines.append)
-  assert read_train_state_metadata(ckpt) == {"updates_done": 2}
+  assert read_train_state_metadata(ckpt) == {"updates_done": 2, "learner_only": False}
   state = load_or_init(trainer, key, ckpt)
   assert int(state.update_step) == 2
   resumed, resumed_metrics = run_training(trainer, train_state=state, chunk_updates=1, log=lines.append)
@@ -38,3 +38,32 @@ def test_driver_trains_several_seeds(tmp_path):
   assert metrics["episodes"].shape == (2, 3)
   np.testing.assert_array_equal(state.update_step, [3, 3])
   assert not np.allclose(state.params["obs_norm"]["mean"][0], state.params["obs_norm"]["mean"][1])
+
+
+def test_learner_only_checkpoint_resumes_learning_in_fresh_envs(tmp_path):
+  """A learner-only checkpoint keeps params, optimizer, key and count; the envs restart from fresh resets."""
+  trainer = tiny_trainer()
+  key = jax.random.PRNGKey(3)
+  ckpt = tmp_path / "train_state"
+  stopped, _ = run_training(trainer, key=key, num_updates=2, chunk_updates=1,
+                            on_chunk=checkpoint_callback(ckpt, learner_only=True), log=lambda line: None)
+  assert read_train_state_metadata(ckpt)["learner_only"] is True
+  state = load_or_init(trainer, key, ckpt)
+  assert int(state.update_step) == 2
+  for field in ("params", "opt_state", "key"):
+    jax.tree.map(np.testing.assert_array_equal, getattr(state, field), getattr(stopped, field))
+  fresh = jax.jit(trainer.init)(key)
+  jax.tree.map(np.testing.assert_array_equal, state.env_state, fresh.env_state)
+  # Learning goes on from the saved params (not from a fresh init) and the count reaches the total.
+  resumed, metrics = run_training(trainer, train_state=state, chunk_updates=1, log=lambda line: None)
+  assert int(resumed.update_step) == 3 and metrics["loss/total"].shape == (1,)
+  assert not np.allclose(resumed.params["obs_norm"]["mean"], fresh.params["obs_norm"]["mean"])
+
+
+def test_deadline_stops_between_chunks():
+  trainer = tiny_trainer()
+  lines = []
+  state, metrics = run_training(trainer, key=jax.random.PRNGKey(0), chunk_updates=1, deadline=0.0,
+                                log=lines.append)
+  assert int(state.update_step) == 0 and metrics == {}
+  assert "time limit" in lines[-1] and "0/3" in lines[-1]
