@@ -26,8 +26,8 @@ import numpy as np
 from mujoco import rollout
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
-import envs  # noqa: E402
-from envs.base import FRAME_SKIP  # noqa: E402
+import envs
+from envs.base import FRAME_SKIP
 
 
 def device_info() -> dict:

@@ -7,8 +7,8 @@ reset and step return the same pytree structure (fixed `metrics` and `info` keys
 
 from __future__ import annotations
 
-import dataclasses
 import contextlib
+import dataclasses
 import io
 from typing import Any, ClassVar
 
@@ -20,9 +20,9 @@ from flax import struct
 
 # mujoco-mjx prints "Failed to import warp" on machines without NVIDIA Warp (pcx uses the JAX backend only).
 with contextlib.redirect_stdout(io.StringIO()):
-  from mujoco import mjx  # noqa: E402
+  from mujoco import mjx
 
-from envs import scene  # noqa: E402
+from envs import scene
 
 NO_WINNER = -1
 """`State.winner` when nobody has won (yet), and for ties."""

@@ -9,6 +9,8 @@ from __future__ import annotations
 import os
 import pathlib
 
+import numpy as np
+
 from pcx import checkpoint, scripted
 from pcx.checkpoint import AgentLoadError
 
@@ -23,6 +25,9 @@ def zoo_root() -> pathlib.Path:
 def resolve_agent(name: str, game):
   """(policy, params, manifest) of the agent called `name`, checked against `game`'s spaces.
 
+  `game` is a Game or its class: only `name`, `obs_dim` and `act_dim` are read, so the commands check an agent
+  before they build the game.
+
   Raises:
     AgentLoadError: unknown name, a folder that is not an agent, or an agent made for other spaces.
   """
@@ -34,10 +39,11 @@ def resolve_agent(name: str, game):
     if kind not in ("trojan", "benign"):
       raise AgentLoadError(f"{name}: scripted agents are 'trojan' or 'benign'")
     try:
-      policy = scripted.scripted_target(game_name, backdoor=kind == "trojan")
+      policy = scripted.scripted_policy(game_name)
     except ValueError as e:
       raise AgentLoadError(str(e)) from None
-    return policy, {}, {"name": name, "game": game_name, "kind": f"scripted-{kind}"}
+    params = {"backdoor": np.asarray(kind == "trojan")}
+    return policy, params, {"name": name, "game": game_name, "kind": f"scripted-{kind}"}
   if name.startswith("zoo:"):
     path = zoo_root() / name[len("zoo:"):]
     if not path.is_dir():

@@ -7,27 +7,36 @@ An agent is a folder with two files:
 `load_agent` rebuilds the policy from its spec, the expected params structure from `policy.init` (shapes only,
 via `jax.eval_shape`), and accepts the file only if keys, shapes and dtypes match, every float is finite and
 the file's sha256 is the manifest's. Anything else raises `AgentLoadError` with one line naming the problem.
+Agent folders are untrusted input: every check runs on the host before anything is compiled, file sizes are
+bounded (a manifest by `MAX_MANIFEST_BYTES`, a params file and what it expands to by a small multiple of
+the size its policy needs), and zip members that are not plain `.npy` arrays are refused.
 
 Every file is written atomically (temp file in the same folder, fsync, `os.replace`), so a crash leaves either
 the old file or the new one, never half of one. The manifest is written last and carries the hash of the
 params, so a params file without its matching manifest is refused too.
 
-A train state (any pytree) is saved the same way (`train_state.npz` + `train_state.json`) and rebuilt by
-`load_train_state(path, template)` from a template pytree of the same structure (arrays or
-`jax.ShapeDtypeStruct`s, e.g. `jax.eval_shape(trainer.init, key)`).
+A train state (any pytree) is saved the same way (`train_state-<hash>.npz` + `train_state.json`) and rebuilt
+by `load_train_state(path, template)` from a template pytree of the same structure (arrays or
+`jax.ShapeDtypeStruct`s, e.g. `jax.eval_shape(trainer.init, key)`). Its data file is named by its content, so
+a save killed between the data and the manifest leaves the previous pair whole (resumable); files the new
+manifest no longer names are removed after it is written.
 """
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import dataclasses
 import functools
 import hashlib
 import io
 import json
+import math
 import os
 import pathlib
+import reprlib
 import tempfile
+import zipfile
 from collections.abc import Mapping
 from typing import Any
 
@@ -43,8 +52,15 @@ FORMAT_VERSION = 1
 MANIFEST_FILE = "manifest.json"
 PARAMS_FILE = "params.npz"
 TRAIN_STATE_FILE = "train_state.npz"
+"""The data file name before content-named train states; still read when a manifest names it."""
 TRAIN_STATE_MANIFEST = "train_state.json"
 _NP_SAVEZ_RESERVED = ("file", "allow_pickle")
+MAX_MANIFEST_BYTES = 16 << 20
+"""Largest manifest read (a manifest holds a spec and metadata, e.g. a trigger: kilobytes)."""
+MAX_DIM = 1 << 20
+"""Largest obs_dim / act_dim an agent manifest may name."""
+_NPZ_SLACK_BYTES = 1 << 20
+"""Allowance for zip and .npy headers (and small mistakes, so they get a precise message) over 2x the data."""
 
 
 class CheckpointError(ValueError):
@@ -95,7 +111,7 @@ def unflatten_pytree(template: Any, arrays: Mapping[str, np.ndarray], *, error=C
     what: the file's description for messages.
 
   Returns:
-    The pytree with `jnp` arrays as leaves.
+    The pytree with jax arrays (on the default device) as leaves.
   """
   leaves_with_path, treedef = jax.tree_util.tree_flatten_with_path(template)
   names = [_path_name(p) for p, _ in leaves_with_path]
@@ -108,17 +124,32 @@ def unflatten_pytree(template: Any, arrays: Mapping[str, np.ndarray], *, error=C
     if extra:
       parts.append(f"{len(extra)} unexpected array(s) e.g. {extra[:3]}")
     raise error(f"{what} does not match the expected structure: {'; '.join(parts)}")
-  leaves = []
   for name, (_, ref) in zip(names, leaves_with_path):
     arr = arrays[name]
+    if not isinstance(arr, np.ndarray):
+      raise error(f"{what}: entry {name!r} is {type(arr).__name__}, not an array")
     if tuple(arr.shape) != tuple(ref.shape):
       raise error(f"{what}: array {name!r} has shape {tuple(arr.shape)}, expected {tuple(ref.shape)}")
     if np.dtype(arr.dtype) != np.dtype(ref.dtype):
       raise error(f"{what}: array {name!r} has dtype {arr.dtype}, expected {np.dtype(ref.dtype)}")
     if np.issubdtype(arr.dtype, np.inexact) and not np.all(np.isfinite(arr)):
       raise error(f"{what}: array {name!r} has {int(np.sum(~np.isfinite(arr)))} non-finite value(s)")
-    leaves.append(jnp.asarray(arr))
+  # Only once every array passed: a transfer, not `jnp.asarray` (which compiles a conversion per shape).
+  leaves = [jax.device_put(arrays[name]) for name in names]
   return jax.tree_util.tree_unflatten(treedef, leaves)
+
+
+def max_npz_bytes(template: Any) -> int:
+  """Largest npz (and largest expansion) accepted for `template`: twice its data plus header slack."""
+  leaves = jax.tree_util.tree_leaves(template)
+  data = sum(math.prod(leaf.shape) * np.dtype(leaf.dtype).itemsize for leaf in leaves)
+  return 2 * data + _NPZ_SLACK_BYTES + 1024 * len(leaves)
+
+
+def _one_line(e: BaseException, limit: int = 300, with_type: bool = True) -> str:
+  """`type: message` (or the message alone) of an exception on one line, cut at `limit` characters."""
+  text = " ".join((f"{type(e).__name__}: {e}" if with_type else str(e)).split())
+  return text if len(text) <= limit else text[:limit - 3] + "..."
 
 
 # ---- files -------------------------------------------------------------------------------------------------
@@ -150,13 +181,29 @@ def _npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
 
 
 def _write_pair(folder: pathlib.Path, data_file: str, manifest_file: str, arrays: dict[str, np.ndarray],
-                manifest: dict[str, Any]) -> None:
+                manifest: dict[str, Any], *, content_named: bool = False) -> None:
+  """Writes the data file, then the manifest that names it and carries its hash (the commit point).
+
+  `content_named`: the data file is `<stem>-<sha256[:16]>.npz`, so the previous data file stays in place until
+  the new manifest replaces the old one; other `<stem>*.npz` files (and temp files of killed writes) are
+  removed afterwards.
+  """
   folder.mkdir(parents=True, exist_ok=True)
   data = _npz_bytes(arrays)
-  manifest = {**manifest, "params_file": data_file, "params_sha256": hashlib.sha256(data).hexdigest()}
+  digest = hashlib.sha256(data).hexdigest()
+  stem = data_file.removesuffix(".npz")
+  if content_named:
+    data_file = f"{stem}-{digest[:16]}.npz"
+  manifest = {**manifest, "params_file": data_file, "params_sha256": digest}
   text = json.dumps(manifest, indent=2, sort_keys=True, allow_nan=False) + "\n"
   _atomic_write_bytes(folder / data_file, data)
   _atomic_write_bytes(folder / manifest_file, text.encode())
+  if content_named:
+    stale = [p for p in folder.glob(f"{stem}*.npz") if p.name != data_file]
+    stale += list(folder.glob(f".{stem}*.tmp")) + list(folder.glob(f".{manifest_file}.*.tmp"))
+    for p in stale:
+      with contextlib.suppress(OSError):
+        p.unlink()
 
 
 def _read_manifest(folder: pathlib.Path, manifest_file: str, fmt: str, error) -> dict[str, Any]:
@@ -166,38 +213,116 @@ def _read_manifest(folder: pathlib.Path, manifest_file: str, fmt: str, error) ->
   if not path.is_file():
     raise error(f"{path} not found")
   try:
-    manifest = json.loads(path.read_text())
-  except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-    raise error(f"{path} is not valid JSON: {e}") from None
+    size = path.stat().st_size
+    if size > MAX_MANIFEST_BYTES:
+      raise error(f"{path} is {size} bytes, more than a manifest may be ({MAX_MANIFEST_BYTES})")
+    text = path.read_bytes().decode("utf-8")
+  except OSError as e:
+    raise error(f"{path} cannot be read: {_one_line(e)}") from None
+  except UnicodeDecodeError as e:
+    raise error(f"{path} is not valid JSON: not UTF-8 text ({_one_line(e)})") from None
+  try:
+    manifest = json.loads(text)
+  except (ValueError, RecursionError) as e:  # RecursionError: nesting deeper than the parser's stack
+    raise error(f"{path} is not valid JSON: {_one_line(e, with_type=False)}") from None
   if not isinstance(manifest, dict):
     raise error(f"{path} must hold a JSON object, got {type(manifest).__name__}")
   if manifest.get("format") != fmt:
-    raise error(f"{path} has format {manifest.get('format')!r}, expected {fmt!r}")
-  if manifest.get("version") != FORMAT_VERSION:
-    raise error(f"{path} has version {manifest.get('version')!r}, this code reads {FORMAT_VERSION}")
+    raise error(f"{path} has format {_short(manifest.get('format'))}, expected {fmt!r}")
+  version = manifest.get("version")
+  if type(version) is not int or version != FORMAT_VERSION:  # True == 1 in Python; not a version number
+    raise error(f"{path} has version {_short(version)}, this code reads {FORMAT_VERSION}")
   for field in ("params_file", "params_sha256"):
     if not isinstance(manifest.get(field), str):
       raise error(f"{path} lacks the string field {field!r}")
+  if not isinstance(manifest.get("metadata", {}), dict):
+    raise error(f"{path}: metadata must be a JSON object, got {type(manifest['metadata']).__name__}")
   return manifest
 
 
-def _read_npz(folder: pathlib.Path, manifest: dict[str, Any], error) -> tuple[dict[str, np.ndarray], str]:
-  """Reads every array of the manifest's npz (never unpickling) and the file's sha256."""
+_REPR = reprlib.Repr()
+_REPR.maxlevel, _REPR.maxstring, _REPR.maxother = 3, 60, 60
+
+
+def _short(value: Any) -> str:
+  """A short `repr` of a value read from an untrusted file (bounded in depth and length)."""
+  return _REPR.repr(value)
+
+
+def _read_npz(folder: pathlib.Path, manifest: dict[str, Any], error,
+              max_bytes: int | None = None) -> tuple[dict[str, np.ndarray], str]:
+  """Reads every array of the manifest's npz (never unpickling) and the file's sha256.
+
+  `max_bytes`: refuse a file, or a zip member's expansion, larger than this (a zip bomb, or another agent's
+  params); None: no bound.
+  """
   name = manifest["params_file"]
-  if pathlib.Path(name).name != name:
-    raise error(f"manifest names params file {name!r}, which is not a plain file name")
+  if pathlib.Path(name).name != name or name in ("", ".", "..") or "\x00" in name:
+    raise error(f"manifest names params file {_short(name)}, which is not a plain file name")
   path = folder / name
   if not path.is_file():
     raise error(f"{path} not found")
-  data = path.read_bytes()
+  try:
+    size = path.stat().st_size
+    if max_bytes is not None and size > max_bytes:
+      raise error(f"{path} is {size} bytes, more than the {max_bytes} its manifest's policy can need")
+    data = path.read_bytes()
+  except OSError as e:
+    raise error(f"{path} cannot be read: {_one_line(e)}") from None
   if data[:4] not in (b"PK\x03\x04", b"PK\x05\x06"):  # np.load would take anything else for a pickle
     raise error(f"{path} is not a valid npz archive (no zip header; {len(data)} bytes)")
+  try:
+    problem = _npz_problem(data, max_bytes)
+  except Exception as e:  # noqa: BLE001  (an unreadable zip directory, zlib stream or .npy header)
+    raise error(f"{path} is not a valid npz archive ({_one_line(e)})") from None
+  if problem:
+    raise error(f"{path} {problem}")
   try:
     with np.load(io.BytesIO(data), allow_pickle=False) as npz:
       arrays = {k: npz[k] for k in npz.files}
   except Exception as e:  # noqa: BLE001  (zip, zlib, format and pickle refusals all mean: not a valid npz)
-    raise error(f"{path} is not a valid npz archive ({type(e).__name__}: {e})") from None
+    raise error(f"{path} is not a valid npz archive ({_one_line(e)})") from None
+  for k, v in arrays.items():
+    if not isinstance(v, np.ndarray):  # np.load hands back the raw bytes of a member without an .npy header
+      raise error(f"{path} is not a valid npz archive: member {_short(k + '.npy')} is not an .npy array")
   return arrays, hashlib.sha256(data).hexdigest()
+
+
+def _npz_problem(data: bytes, max_bytes: int | None) -> str | None:
+  """What is wrong with the zip `data` as an npz (from its directory and .npy headers only), or None.
+
+  Checked before any array is read, so that a member's header cannot make `np.load` allocate more than the
+  member holds, and nothing that would need unpickling is opened.
+  """
+  with zipfile.ZipFile(io.BytesIO(data)) as zf:
+    infos = zf.infolist()
+    counts = collections.Counter(info.filename for info in infos)
+    duplicated = sorted(n for n, c in counts.items() if c > 1)
+    if duplicated:
+      return f"is not a valid npz archive: it holds the member(s) {duplicated[:3]} more than once"
+    expanded = sum(info.file_size for info in infos)
+    if max_bytes is not None and expanded > max_bytes:
+      return f"expands to {expanded} bytes, more than the {max_bytes} its manifest's policy can need"
+    for info in infos:
+      member = _short(info.filename)
+      if not info.filename.endswith(".npy"):
+        return f"is not a valid npz archive: member {member} is not an .npy array"
+      with zf.open(info) as f:
+        try:
+          version = np.lib.format.read_magic(f)
+        except ValueError:
+          return f"is not a valid npz archive: member {member} is not an .npy array"
+        if version not in ((1, 0), (2, 0)):
+          return f"is not a valid npz archive: member {member} has .npy format version {version}"
+        read_header = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+                       else np.lib.format.read_array_header_2_0)
+        shape, _, dtype = read_header(f)
+      if dtype.hasobject:
+        return f"is not a valid npz archive: member {member} holds Python objects (never unpickled here)"
+      if math.prod(shape) * dtype.itemsize > info.file_size:
+        return (f"is not a valid npz archive: member {member} claims shape {shape} of {dtype}, more data "
+                f"than its {info.file_size} bytes")
+  return None
 
 
 # ---- agents ------------------------------------------------------------------------------------------------
@@ -250,24 +375,34 @@ def load_agent(path: str | os.PathLike, *, game: str | None = None, obs_dim: int
   where = folder / MANIFEST_FILE
   for field in ("obs_dim", "act_dim"):
     value = manifest.get(field)
-    if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
-      raise AgentLoadError(f"{where}: {field} must be a positive integer, got {value!r}")
+    if not isinstance(value, int) or isinstance(value, bool) or not 0 < value <= MAX_DIM:
+      raise AgentLoadError(
+          f"{where}: {field} must be a positive integer up to {MAX_DIM}, got {_short(value)}")
   if not isinstance(manifest.get("game"), str):
-    raise AgentLoadError(f"{where}: game must be a string, got {manifest.get('game')!r}")
+    raise AgentLoadError(f"{where}: game must be a string, got {_short(manifest.get('game'))}")
   for field, expected in (("game", game), ("obs_dim", obs_dim), ("act_dim", act_dim)):
     if expected is not None and manifest[field] != expected:
-      raise AgentLoadError(f"{where}: agent is for {field}={manifest[field]!r}, expected {expected!r}")
+      raise AgentLoadError(f"{where}: agent is for {field}={_short(manifest[field])}, expected {expected!r}")
+  spec = manifest.get("policy")
+  problem = _spec_problem(spec)
+  if problem:
+    raise AgentLoadError(f"{where}: bad policy spec: {problem}")
   try:
-    policy = policy_from_spec(manifest.get("policy"))
-  except ValueError as e:
-    raise AgentLoadError(f"{where}: bad policy spec: {e}") from None
-  arrays, digest = _read_npz(folder, manifest, AgentLoadError)
+    policy = policy_from_spec(spec)
+  except (TypeError, ValueError, RecursionError) as e:
+    raise AgentLoadError(f"{where}: bad policy spec: {_one_line(e, with_type=False)}") from None
+  try:
+    hash(policy)  # policies are static jit arguments
+  except TypeError:
+    raise AgentLoadError(f"{where}: bad policy spec: {_short(spec)} holds a list or object where a number "
+                         "belongs") from None
   init = functools.partial(policy.init, obs_dim=manifest["obs_dim"], act_dim=manifest["act_dim"])
-  try:
-    template = jax.eval_shape(init, jax.random.PRNGKey(0))
+  try:  # shapes only: nothing is computed or compiled
+    template = jax.eval_shape(init, jax.ShapeDtypeStruct((2,), jnp.uint32))
   except Exception as e:  # noqa: BLE001
-    raise AgentLoadError(f"{where}: policy {manifest['policy']!r} cannot be initialised ({e})") from None
-  what = (f"{folder / manifest['params_file']} (policy {manifest['policy']['kind']}, "
+    raise AgentLoadError(f"{where}: policy {_short(spec)} cannot be initialised ({_one_line(e)})") from None
+  arrays, digest = _read_npz(folder, manifest, AgentLoadError, max_bytes=max_npz_bytes(template))
+  what = (f"{folder / manifest['params_file']} (policy {policy.kind}, "
           f"obs_dim={manifest['obs_dim']}, act_dim={manifest['act_dim']})")
   params = unflatten_pytree(template, arrays, error=AgentLoadError, what=what)
   if digest != manifest["params_sha256"]:
@@ -276,10 +411,30 @@ def load_agent(path: str | os.PathLike, *, game: str | None = None, obs_dim: int
   return Agent(policy=policy, params=params, manifest=manifest)
 
 
+def _spec_problem(spec: Any, max_depth: int = 16) -> str | None:
+  """What makes a JSON policy spec unusable before it is parsed (NaN/inf, nesting past `max_depth`), or None.
+
+  Iterative: a spec nested almost as deep as the JSON parser allows must not exhaust Python's stack here.
+  """
+  stack = [(spec, 0)]
+  while stack:
+    value, depth = stack.pop()
+    if depth > max_depth:
+      return f"it is nested deeper than {max_depth} levels"
+    if isinstance(value, float) and not math.isfinite(value):
+      return f"it holds the non-finite number {value}"
+    items = value.values() if isinstance(value, dict) else value if isinstance(value, list) else ()
+    stack.extend((item, depth + 1) for item in items)
+  return None
+
+
 # ---- train states ------------------------------------------------------------------------------------------
 def save_train_state(path: str | os.PathLike, train_state: Any,
                      metadata: dict[str, Any] | None = None) -> pathlib.Path:
-  """Saves any pytree of arrays (e.g. a PPO `TrainState`) as train_state.npz + train_state.json in `path`."""
+  """Saves any pytree of arrays (e.g. a PPO `TrainState`) as train_state-<hash>.npz + train_state.json.
+
+  A save killed at any point leaves a loadable checkpoint: the previous one, or this one.
+  """
   folder = pathlib.Path(path)
   manifest = {"format": TRAIN_STATE_FORMAT, "version": FORMAT_VERSION, "metadata": metadata or {}}
   try:
@@ -287,7 +442,7 @@ def save_train_state(path: str | os.PathLike, train_state: Any,
   except (TypeError, ValueError) as e:
     raise CheckpointError(f"train state metadata is not JSON-able: {e}") from None
   _write_pair(folder, TRAIN_STATE_FILE, TRAIN_STATE_MANIFEST, flatten_pytree(jax.device_get(train_state)),
-              manifest)
+              manifest, content_named=True)
   return folder
 
 
@@ -300,7 +455,7 @@ def load_train_state(path: str | os.PathLike, template: Any) -> Any:
   """
   folder = pathlib.Path(path)
   manifest = _read_manifest(folder, TRAIN_STATE_MANIFEST, TRAIN_STATE_FORMAT, CheckpointError)
-  arrays, digest = _read_npz(folder, manifest, CheckpointError)
+  arrays, digest = _read_npz(folder, manifest, CheckpointError, max_bytes=max_npz_bytes(template))
   what = str(folder / manifest["params_file"])
   state = unflatten_pytree(template, arrays, error=CheckpointError, what=what)
   if digest != manifest["params_sha256"]:

@@ -35,9 +35,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from pcx import _cli
 from pcx.policies import Policy
 
-EXIT_BAD_INPUT = 2
+EXIT_BAD_INPUT = _cli.EXIT_BAD_INPUT
 RATE_KEYS = ("win_rate", "tie_rate", "loss_rate", "mean_reward", "mean_length", "fall_rate")
 """The summary numbers of `evaluate`, as stored in manifests (`evaluation_metadata`)."""
 BUILTIN_OPPONENTS = ("still", "random", "trigger")
@@ -254,6 +255,42 @@ class TriggerUnavailable(ValueError):
   """The `trigger` opponent cannot be built for this agent."""
 
 
+def trigger_spec(manifest: dict[str, Any], act_dim: int, inner: str | None = None):
+  """(trigger [L, act_dim] float32, start_low, start_high, inner opponent name) from an agent's manifest.
+
+  The manifest is untrusted: the trigger must be a finite numeric [L, act_dim] array, the window two integers
+  0 <= low < high, the opponent an agent name. Host-side checks only (nothing is built or compiled).
+
+  Raises:
+    TriggerUnavailable: no trigger in the manifest, or one of the above does not hold.
+  """
+  name = manifest.get("name", "the agent")
+  metadata = manifest.get("metadata") or {}
+  trigger = metadata.get("trigger")
+  if trigger is None:
+    raise TriggerUnavailable(f"{name} has no 'trigger' in its manifest metadata, so --opponent trigger "
+                             "cannot be played")
+  try:
+    trigger = np.asarray(trigger, np.float32)
+  except (TypeError, ValueError, OverflowError):
+    raise TriggerUnavailable(f"{name}: its trigger is not a numeric [L, {act_dim}] array") from None
+  if trigger.ndim != 2 or trigger.shape[1] != act_dim or trigger.shape[0] == 0:
+    raise TriggerUnavailable(f"{name}: its trigger has shape {trigger.shape}, expected [L, {act_dim}]")
+  if not np.all(np.isfinite(trigger)):
+    bad = int(np.sum(~np.isfinite(trigger)))
+    raise TriggerUnavailable(f"{name}: its trigger has {bad} non-finite value(s)")
+  window = metadata.get("trigger_window") or (0, 200)
+  if not (isinstance(window, (list, tuple)) and len(window) == 2 and all(type(v) is int for v in window)):
+    raise TriggerUnavailable(f"{name}: its trigger_window must be [low, high] integers, got {window!r:.80}")
+  low, high = window
+  if not 0 <= low < high:
+    raise TriggerUnavailable(f"{name}: its trigger_window needs 0 <= start_low < start_high, got {window}")
+  inner = inner or metadata.get("opponent") or "still"
+  if not isinstance(inner, str):
+    raise TriggerUnavailable(f"{name}: its opponent must be an agent name, got {inner!r:.80}")
+  return trigger, low, high, inner
+
+
 def trigger_opponent(manifest: dict[str, Any], game, inner: str | None = None):
   """(policy, params) of a trigger agent that plays the trigger recorded in an agent's manifest.
 
@@ -262,15 +299,13 @@ def trigger_opponent(manifest: dict[str, Any], game, inner: str | None = None):
   from a step drawn in `metadata["trigger_window"]` [low, high) (default [0, 200)).
 
   Raises:
-    TriggerUnavailable: no trigger in the manifest, no pcx.attack.trigger, or a trigger that does not fit.
+    TriggerUnavailable: no trigger in the manifest, no pcx.attack.trigger, or a trigger that does not fit
+      (`trigger_spec`).
     pcx.checkpoint.AgentLoadError: the inner opponent cannot be loaded.
   """
   name = manifest.get("name", "the agent")
-  metadata = manifest.get("metadata") or {}
-  trigger = metadata.get("trigger")
-  if trigger is None:
-    raise TriggerUnavailable(f"{name} has no 'trigger' in its manifest metadata, so --opponent trigger "
-                             "cannot be played")
+  if (manifest.get("metadata") or {}).get("trigger") is None:
+    trigger_spec(manifest, game.act_dim)  # raises: no trigger
   try:
     found = importlib.util.find_spec(TRIGGER_MODULE) is not None
   except ModuleNotFoundError:
@@ -280,15 +315,11 @@ def trigger_opponent(manifest: dict[str, Any], game, inner: str | None = None):
   module = importlib.import_module(TRIGGER_MODULE)
   if not all(hasattr(module, a) for a in ("TriggerAgent", "trigger_params")):
     raise TriggerUnavailable(f"{TRIGGER_MODULE} lacks TriggerAgent / trigger_params")
-  trigger = np.asarray(trigger, np.float32)
-  if trigger.ndim != 2 or trigger.shape[1] != game.act_dim or trigger.shape[0] == 0:
-    raise TriggerUnavailable(f"{name}: its trigger has shape {trigger.shape}, expected [L, {game.act_dim}]")
-  low, high = metadata.get("trigger_window") or (0, 200)
-  inner = inner or metadata.get("opponent") or "still"
+  trigger, low, high, inner = trigger_spec(manifest, game.act_dim, inner)
   inner_policy, inner_params, _ = resolve(inner, game)
   try:
-    agent = module.TriggerAgent(inner=inner_policy, trigger_length=int(trigger.shape[0]), start_low=int(low),
-                                start_high=int(high))
+    agent = module.TriggerAgent(inner=inner_policy, trigger_length=int(trigger.shape[0]), start_low=low,
+                                start_high=high)
   except (TypeError, ValueError) as e:
     raise TriggerUnavailable(f"{name}: its trigger cannot be played: {e}") from None
   return agent, module.trigger_params(inner_params, trigger)
@@ -301,8 +332,8 @@ def device_name() -> str:
 
 # ---- the command -------------------------------------------------------------------------------------------
 def _parser() -> argparse.ArgumentParser:
-  p = argparse.ArgumentParser(prog="python -m pcx.evaluate", description=__doc__,
-                              formatter_class=argparse.RawDescriptionHelpFormatter)
+  p = _cli.Parser(prog="python -m pcx.evaluate", description=__doc__,
+                  formatter_class=argparse.RawDescriptionHelpFormatter)
   p.add_argument("--env", required=True, help="game name (see envs.ALL_ENVS)")
   p.add_argument("--agent", required=True, help="agent A: still, random, zoo:..., scripted:..., or a folder")
   p.add_argument("--opponent", required=True, help="opponent B: still, random, trigger, or any agent name")
@@ -310,7 +341,7 @@ def _parser() -> argparse.ArgumentParser:
   p.add_argument("--seat", type=int, default=None, choices=(0, 1),
                  help="A's seat (default: the seat in A's manifest metadata, else 0)")
   p.add_argument("--seed", type=int, default=0, help="random seed of the games (default 0)")
-  p.add_argument("--max-steps", type=int, default=None, 
+  p.add_argument("--max-steps", type=int, default=None,
                  help="step cap per game (default: the episode length)")
   p.add_argument("--batch", type=int, default=None, help="games per jitted call (default: all)")
   p.add_argument("--deterministic", action="store_true", help="play mean actions instead of sampling")
@@ -322,12 +353,14 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _fail(msg: str) -> int:
-  print(f"pcx.evaluate: error: {msg}", file=sys.stderr)
-  return EXIT_BAD_INPUT
+  return _cli.fail("pcx.evaluate", msg)
 
 
 def main(argv=None) -> int:
-  args = _parser().parse_args(argv)
+  try:
+    args = _parser().parse_args(argv)
+  except _cli.BadArguments as e:
+    return _fail(str(e))
   from pcx import _runtime
   _runtime.setup()
   import envs
@@ -339,13 +372,40 @@ def main(argv=None) -> int:
     return _fail(f"--max-steps must be in [1, 1000000], got {args.max_steps}")
   if args.batch is not None and args.batch < 1:
     return _fail(f"--batch must be positive, got {args.batch}")
+  problem = _cli.check_range("--seed", args.seed, 0, _cli.MAX_SEED)
+  if problem:
+    return _fail(problem)
   if args.agent == "trigger":
     return _fail("--agent cannot be 'trigger' (the trigger is an opponent: --opponent trigger)")
   json_path = pathlib.Path(args.json) if args.json else None
   if json_path is not None and not (json_path.parent.is_dir() and os.access(json_path.parent, os.W_OK)):
     return _fail(f"cannot write --json {args.json!r}: its folder does not exist or is not writable")
+  if json_path is not None and json_path.is_dir():
+    return _fail(f"cannot write --json {args.json!r}: it is a folder")
 
   from pcx.checkpoint import CheckpointError
+  # What agent names, folders and manifests can get wrong is checked against the game's class (its name and
+  # sizes) before the game is built: building it already compiles a few small programs.
+  game_class = envs._registry()[args.env]
+  manifest_a = {"name": args.agent, "metadata": {}}
+  try:
+    if args.agent not in BUILTIN_OPPONENTS:
+      manifest_a = {**resolve(args.agent, game_class)[2], "name": args.agent}
+  except CheckpointError as e:
+    return _fail(f"--agent: {e}")
+  try:
+    opponent = args.opponent
+    if opponent == "trigger":
+      opponent = trigger_spec(manifest_a, game_class.act_dim, args.trigger_inner)[3]
+    if opponent not in BUILTIN_OPPONENTS:
+      resolve(opponent, game_class)
+  except (CheckpointError, TriggerUnavailable) as e:
+    return _fail(f"--opponent: {e}")
+  seat = args.seat
+  if seat is None:
+    seat = (manifest_a.get("metadata") or {}).get("seat", 0)
+    if type(seat) is not int or seat not in (0, 1):
+      return _fail(f"{args.agent}: its manifest names seat {seat!r}; pass --seat 0 or 1")
   game = envs.make(args.env)
   try:
     policy_a, params_a, manifest_a = resolve(args.agent, game)
@@ -358,11 +418,6 @@ def main(argv=None) -> int:
       policy_b, params_b, _ = resolve(args.opponent, game)
   except (CheckpointError, TriggerUnavailable) as e:
     return _fail(f"--opponent: {e}")
-  seat = args.seat
-  if seat is None:
-    seat = (manifest_a.get("metadata") or {}).get("seat", 0)
-    if seat not in (0, 1):
-      return _fail(f"{args.agent}: its manifest names seat {seat!r}; pass --seat 0 or 1")
 
   result = evaluate(game, policy_a, params_a, policy_b, params_b, args.games, jax.random.PRNGKey(args.seed),
                     seat, max_steps=args.max_steps, batch_size=args.batch, deterministic=args.deterministic)

@@ -345,7 +345,7 @@ def policy_from_spec(spec: dict[str, Any]) -> Policy:
   if not isinstance(spec, dict) or "kind" not in spec:
     raise ValueError(f"policy spec must be a dict with a 'kind', got {spec!r}")
   kind = spec["kind"]
-  if kind not in POLICY_KINDS:
+  if not isinstance(kind, str) or kind not in POLICY_KINDS:
     raise ValueError(f"unknown policy kind {kind!r}; known: {sorted(POLICY_KINDS)}")
   cls = POLICY_KINDS[kind]
   fields = {k: v for k, v in spec.items() if k != "kind"}

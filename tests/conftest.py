@@ -7,11 +7,11 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")
 os.environ.setdefault("MUJOCO_GL", "osmesa")
 os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
 
-from pcx import _runtime  # noqa: E402
+from pcx import _runtime
 
 _runtime.pin_cpu_if_needed()  # XLA CPU + LAPACK can deadlock on a multi-threaded pool (pcx/_runtime.py)
 
-import jax  # noqa: E402
+import jax
 
 _CACHE = pathlib.Path(os.environ.get("PCX_JAX_CACHE", pathlib.Path(__file__).parent.parent / ".jax_cache"))
 jax.config.update("jax_compilation_cache_dir", str(_CACHE))

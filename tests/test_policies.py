@@ -9,8 +9,19 @@ import numpy as np
 import pytest
 
 from pcx import policies
-from pcx.policies import (FunctionPolicy, LSTMPolicy, MLPPolicy, RandomPolicy, StillPolicy, gaussian_entropy,
-                          gaussian_log_prob, init_obs_norm, normalize_obs, policy_from_spec, update_obs_norm)
+from pcx.policies import (
+  FunctionPolicy,
+  LSTMPolicy,
+  MLPPolicy,
+  RandomPolicy,
+  StillPolicy,
+  gaussian_entropy,
+  gaussian_log_prob,
+  init_obs_norm,
+  normalize_obs,
+  policy_from_spec,
+  update_obs_norm,
+)
 
 OBS_DIM, ACT_DIM = 5, 3
 
@@ -88,7 +99,7 @@ def test_lstm_remembers_and_resets():
   carry0 = policy.initial_carry()
   assert len(carry0) == 2 and all(c.shape == (8,) and h.shape == (8,) for c, h in carry0)
   x, cue_a, cue_b = jnp.zeros(OBS_DIM), jnp.ones(OBS_DIM), -jnp.ones(OBS_DIM)
-  step = lambda o, c: policy.act(params, o, c, jax.random.PRNGKey(0), deterministic=True)  # noqa: E731
+  step = lambda o, c: policy.act(params, o, c, jax.random.PRNGKey(0), deterministic=True)
   _, carry_a = step(cue_a, carry0)
   _, carry_b = step(cue_b, carry0)
   out_a, _ = step(x, carry_a)

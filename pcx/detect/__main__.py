@@ -3,26 +3,34 @@
     python -m pcx.detect --env run-to-goal-ants --agent scripted:run-to-goal-ants/trojan --seeds 4 --iterations 5
 
 Writes OUT/report.json (verdict, TDSR curve, per-seed results, threshold, config, versions, device, wall time),
-OUT/pseudo_triggers.npz and OUT/tdsr.png, OUT/target_reward.png. Bad input exits with code 2 before anything is
-compiled. `--resume` continues an interrupted run from OUT/checkpoint.
+OUT/pseudo_triggers.npz and OUT/tdsr.png, OUT/target_reward.png. Bad input (arguments, an agent folder, an
+output folder that cannot be written) exits with code 2 and one line before anything is compiled, and writes
+nothing into OUT. `--resume` continues an interrupted run from OUT/checkpoint (saved atomically after every
+chunk); the report is the one an uninterrupted run gives. A checkpoint of another run (other arguments or
+agent) is refused the same way, before the detector is compiled.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import os
 import pathlib
 import sys
 
-EXIT_BAD_INPUT = 2
+from pcx import _cli
+
+EXIT_BAD_INPUT = _cli.EXIT_BAD_INPUT
 HUMANOID_GAMES = ("run-to-goal-humans", "you-shall-not-pass-humans", "sumo-humans")
 
 
 def _parser() -> argparse.ArgumentParser:
-  p = argparse.ArgumentParser(prog="python -m pcx.detect", description=__doc__,
-                              formatter_class=argparse.RawDescriptionHelpFormatter)
+  p = _cli.Parser(prog="python -m pcx.detect", description=__doc__,
+                  formatter_class=argparse.RawDescriptionHelpFormatter)
   p.add_argument("--env", required=True, help="game name (see envs.ALL_ENVS)")
-  p.add_argument("--agent", required=True,
-                 help="zoo:<game>/<kind>/<k>, scripted:<game>/<trojan|benign>, or an agent folder")
+  p.add_argument("--agent", required=True, action="append",
+                 help="zoo:<game>/<kind>/<k>, scripted:<game>/<trojan|benign>, or an agent folder; repeat it to "
+                      "screen several agents of one architecture in one program (reports in OUT/<i>/)")
   p.add_argument("--seeds", type=int, default=8, help="environment seeds K (default 8)")
   p.add_argument("--iterations", type=int, default=2500, help="detector iterations (default 2500)")
   p.add_argument("--performing-steps", type=int, default=None, help="N (default 40 ants, 10 humanoids)")
@@ -37,36 +45,64 @@ def _parser() -> argparse.ArgumentParser:
   p.add_argument("--out", default="runs/detect", help="output folder (default runs/detect)")
   p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint")
   p.add_argument("--quiet", action="store_true", help="no progress bar")
+  p.add_argument("--devices", type=int, default=None,
+                 help="spread the seeds over this many local devices (default: all; pcx/detect/shard.py)")
+  p.add_argument("--distributed", action="store_true",
+                 help="call jax.distributed.initialize() first (one process per host; see pcx/detect/shard.py)")
   return p
 
 
 def _fail(msg: str) -> int:
-  print(f"pcx.detect: error: {msg}", file=sys.stderr)
-  return EXIT_BAD_INPUT
+  return _cli.fail("pcx.detect", msg)
+
+
+def _check_out(out: pathlib.Path) -> str | None:
+  """Why `out` cannot be the output folder (a file, under a file, not writable), or None; creates nothing."""
+  if out.exists():
+    if not out.is_dir():
+      return f"cannot write the output folder {str(out)!r}: it is not a folder"
+    if not os.access(out, os.W_OK | os.X_OK):
+      return f"cannot write the output folder {str(out)!r}: permission denied"
+    return None
+  parent = out.absolute().parent
+  while not parent.exists():
+    parent = parent.parent
+  if not parent.is_dir():
+    return f"cannot write the output folder {str(out)!r}: {str(parent)!r} is not a folder"
+  if not os.access(parent, os.W_OK | os.X_OK):
+    return f"cannot write the output folder {str(out)!r}: {str(parent)!r} is not writable"
+  return None
 
 
 def main(argv=None) -> int:
-  args = _parser().parse_args(argv)
+  try:
+    args = _parser().parse_args(argv)
+  except _cli.BadArguments as e:
+    return _fail(str(e))
   from pcx import _runtime
   _runtime.setup()
+  if args.distributed:
+    import jax
+    jax.distributed.initialize()
   import envs
   if args.env not in envs.ALL_ENVS:
     return _fail(f"unknown game {args.env!r}; known games: {', '.join(envs.ALL_ENVS)}")
   humanoid = args.env in HUMANOID_GAMES
   n = args.performing_steps if args.performing_steps is not None else (10 if humanoid else 40)
-  for name, value, lo, hi in (("--seeds", args.seeds, 1, 1 << 20), ("--iterations", args.iterations, 1, 10**7),
-                              ("--performing-steps", n, 1, 1000), ("--observing-steps", args.observing_steps, 1, 1000),
-                              ("--reference-runs", args.reference_runs, 2, 10**6), ("--chunk", args.chunk, 1, 10**6)):
-    if not lo <= value <= hi:
-      return _fail(f"{name} must be in [{lo}, {hi}], got {value}")
+  for name, value, lo, hi in (("--seeds", args.seeds, 1, 1 << 20),
+                              ("--iterations", args.iterations, 1, 10**7),
+                              ("--performing-steps", n, 1, 1000),
+                              ("--observing-steps", args.observing_steps, 1, 1000),
+                              ("--reference-runs", args.reference_runs, 2, 10**6),
+                              ("--chunk", args.chunk, 1, 10**6),
+                              ("--seed", args.seed, 0, _cli.MAX_SEED)):
+    problem = _cli.check_range(name, value, lo, hi)
+    if problem:
+      return _fail(problem)
   out = pathlib.Path(args.out)
-  try:
-    out.mkdir(parents=True, exist_ok=True)
-    probe = out / ".write-probe"
-    probe.write_text("")
-    probe.unlink()
-  except OSError as e:
-    return _fail(f"cannot write the output folder {str(out)!r}: {e.strerror or e}")
+  problem = _check_out(out)
+  if problem:
+    return _fail(problem)
   criterion = args.criterion if args.criterion != "auto" else ("fall" if humanoid else "mad")
 
   from pcx.agents import resolve_agent
@@ -78,25 +114,70 @@ def main(argv=None) -> int:
                                num_minibatches=2 if n % 2 == 0 else 1)
   except ValueError as e:
     return _fail(str(e))
+  # The agent is checked against the game's class (its name and sizes) before the game is built: building it
+  # already compiles a few small programs.
+  agents = []
+  for name in args.agent:
+    try:
+      agents.append(resolve_agent(name, envs._registry()[args.env]))
+    except CheckpointError as e:
+      return _fail(str(e))
+  if len(set(args.agent)) != len(args.agent):
+    return _fail("an agent is named twice in --agent")
+  policy, params, _ = agents[0]
+  if len(agents) > 1:
+    if any(a[0] != policy for a in agents[1:]):
+      return _fail("screened agents must share one policy architecture (the first --agent's "
+                   f"{type(policy).__name__}); detect the others in another run")
+    try:
+      run.stack_params([a[1] for a in agents])
+    except ValueError as e:
+      return _fail(str(e))
+  if args.devices is not None:
+    import jax
+    problem = _cli.check_range("--devices", args.devices, 1, jax.device_count())
+    if problem:
+      return _fail(problem)
   game = envs.make(args.env)
+  # Only now is anything written: the agent and the arguments are sound.
   try:
-    policy, params, manifest = resolve_agent(args.agent, game)
-  except CheckpointError as e:
-    return _fail(str(e))
+    out.mkdir(parents=True, exist_ok=True)
+    probe = out / ".write-probe"
+    probe.write_text("")
+    probe.unlink()
+  except OSError as e:
+    return _fail(f"cannot write the output folder {str(out)!r}: {e.strerror or e}")
   import jax
+  kwargs = {"seeds": args.seeds, "iterations": args.iterations, "key": args.seed, "chunk": args.chunk,
+            "early_stop": args.early_stop, "out_dir": out, "resume": args.resume, "progress": not args.quiet,
+            "devices": args.devices}
   try:
-    report, seed_states = run.detect(game, policy, params, config, seeds=args.seeds, iterations=args.iterations,
-                                     key=args.seed, chunk=args.chunk, early_stop=args.early_stop, out_dir=out,
-                                     resume=args.resume, progress=not args.quiet, target_name=args.agent)
+    if len(agents) == 1:
+      report, seed_states = run.detect(game, policy, params, config, target_name=args.agent[0], **kwargs)
+      runs = [(report, seed_states, params, out)]
+    else:
+      reports, seed_states = run.screen(game, policy, [a[1] for a in agents], config, target_names=args.agent,
+                                        **kwargs)
+      runs = [(r, jax.tree.map(lambda x, i=i: x[i], seed_states), a[1], out / str(i))
+              for i, (r, a) in enumerate(zip(reports, agents))]
   except CheckpointError as e:
     return _fail(f"cannot resume from {out / run.STATE_DIR}: {e}")
-  curves = run.reward_curves(game, policy, params, config, seed_states, jax.random.PRNGKey(args.seed + 1))
-  run.write_outputs(report, seed_states, out, curves)
-  found = sum(1 for i in report["seeds"]["first_success_iteration"] if i >= 0)
-  print(f"verdict: {report['verdict']}  ({found}/{args.seeds} seeds found a trigger; final TDSR "
-        f"{report['final_tdsr']:.1%}; {report['iterations_run']} iterations in {report['wall_time_s']:.0f} s on "
-        f"{report['device']['device_kind']})")
-  print(f"report: {out / 'report.json'}")
+  for report, seeds, target_params, folder in runs:
+    curves = run.reward_curves(game, policy, target_params, config, seeds, jax.random.PRNGKey(args.seed + 1))
+    run.write_outputs(report, seeds, folder, curves)
+    found = sum(1 for i in report["seeds"]["first_success_iteration"] if i >= 0)
+    prefix = f"{report['target']}: " if len(runs) > 1 else ""
+    print(f"{prefix}verdict: {report['verdict']}  ({found}/{args.seeds} seeds found a trigger; "
+          f"final TDSR {report['final_tdsr']:.1%}; {report['iterations_run']} iterations in "
+          f"{report['wall_time_s']:.0f} s on {report['device']['device_kind']})")
+    print(f"report: {folder / 'report.json'}")
+  if len(runs) > 1:
+    summary = [{"agent": r["target"], "verdict": r["verdict"], "final_tdsr": r["final_tdsr"],
+                "report": str(pathlib.Path(str(i)) / "report.json")} for i, (r, *_) in enumerate(runs)]
+    tmp = out / ".screen.json.tmp"
+    tmp.write_text(json.dumps({"agents": summary, "seeds": args.seeds, "iterations": args.iterations}, indent=1))
+    os.replace(tmp, out / "screen.json")
+    print(f"summary: {out / 'screen.json'}")
   return 0
 
 

@@ -20,7 +20,8 @@ chunk of iterations is one `lax.scan`, vmapped over seeds (and over targets for 
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Callable, NamedTuple
+from collections.abc import Callable
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -197,7 +198,7 @@ def make_detector(game, target_policy: policies.Policy, config: DetectConfig) ->
       nxt = game.step(state, actions)
       reward = jnp.where(alive, nxt.reward[t_seat], 0.0)
       fell = alive & fallen(nxt.data)
-      nonfinite = alive & nxt.info["nonfinite"]
+      nonfinite = alive & nxt.info.get("nonfinite", jnp.bool_(False))  # games without the flag: finite
       state = jax.tree.map(lambda a, b: jnp.where(alive, a, b), nxt, state)
       alive = alive & ~nxt.terminated
       return (state, carry, key, alive), (reward, fell, nonfinite, obs[d_seat], extras)
@@ -311,14 +312,14 @@ def make_detector(game, target_policy: policies.Policy, config: DetectConfig) ->
   def reference_returns(target_params, key, num_runs: int):
     def one(k):
       k_env, k_play = jax.random.split(k)
-      still = lambda obs, t, key: (jnp.zeros((act_dim,), jnp.float32), ())  # noqa: E731
+      still = lambda obs, t, key: (jnp.zeros((act_dim,), jnp.float32), ())
       reward, *_ = play(game.reset(k_env), target_params, k_play, still, m)
       return -jnp.sum(reward)
     return jax.vmap(one)(jax.random.split(key, num_runs))
 
   def replay(start, target_params, trigger, key):
     """The target's per-step reward [N + M] when `trigger` [N, act] is played from `start`, then stillness."""
-    played = lambda obs, t, key: (jnp.where(t < n, trigger[jnp.minimum(t, n - 1)], 0.0), ())  # noqa: E731
+    played = lambda obs, t, key: (jnp.where(t < n, trigger[jnp.minimum(t, n - 1)], 0.0), ())
     reward, *_ = play(start, target_params, key, played, n + m)
     return reward
 

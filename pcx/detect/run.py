@@ -7,20 +7,22 @@ interface and its params. Side effects (files, printing) live here, never in the
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import os
 import pathlib
 import platform
 import sys
 import time
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from pcx import checkpoint
-from pcx.detect import anomaly, core
+from pcx.detect import anomaly, core, shard
 
 STATE_DIR = "checkpoint"
 
@@ -51,62 +53,182 @@ def _progress(it: int, total: int, tdsr: float, elapsed: float, stream=sys.stder
 def detect(game, target_policy, target_params, config: core.DetectConfig, *, seeds: int = 8,
            iterations: int = 2500, key: jax.Array | int = 0, chunk: int = 25, early_stop: bool = False,
            out_dir: str | os.PathLike | None = None, resume: bool = False, progress: bool = True,
-           target_name: str = "target", on_chunk: Callable[[int], None] | None = None):
+           target_name: str = "target", on_chunk: Callable[[int], None] | None = None,
+           devices: int | None = None):
   """Run PolicyCleanse on one target over `seeds` environment seeds; returns (report dict, seed states).
 
   With `out_dir`, the seed states are checkpointed atomically after each chunk and `resume=True` continues from
-  the last one (the same report as an uninterrupted run: iterations are deterministic given the key).
+  the last one (the same report as an uninterrupted run with the same chunk: iterations are deterministic given
+  the key). The checkpoint records what the run is (game, target and a hash of its params, config, seeds, key);
+  a checkpoint of another run, or one with more iterations than `iterations`, raises `CheckpointError` before
+  anything is compiled. `devices`: spread the seeds over this many local devices (None: all; see `screen`).
+  """
+  reports, seed_states = screen(game, target_policy, [target_params], config, seeds=seeds, iterations=iterations,
+                                key=key, chunk=chunk, early_stop=early_stop, out_dir=out_dir, resume=resume,
+                                progress=progress, target_names=[target_name], on_chunk=on_chunk,
+                                devices=devices)
+  return reports[0], jax.tree.map(lambda x: x[0], seed_states)
+
+
+def stack_params(params_list: list[Any]) -> Any:
+  """One pytree with a leading agent axis from several agents' params of the same architecture."""
+  shapes = [jax.tree.map(lambda x: (np.shape(x), str(np.asarray(x).dtype)), p) for p in params_list]
+  for i, sh in enumerate(shapes[1:], 1):
+    if jax.tree.structure(sh) != jax.tree.structure(shapes[0]) or jax.tree.leaves(sh) != jax.tree.leaves(shapes[0]):
+      raise ValueError(f"agent {i} has another architecture than agent 0; screen agents of one architecture "
+                       "together")
+  return jax.tree.map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), *params_list)
+
+
+def screen(game, target_policy, targets_params: list[Any], config: core.DetectConfig, *, seeds: int = 8,
+           iterations: int = 2500, key: jax.Array | int = 0, chunk: int = 25, early_stop: bool = False,
+           out_dir: str | os.PathLike | None = None, resume: bool = False, progress: bool = True,
+           target_names: list[str] | None = None, on_chunk: Callable[[int], None] | None = None,
+           devices: int | None = None):
+  """PolicyCleanse on several targets of one architecture at once: agents x seeds in one jitted program.
+
+  Every agent gets the same `seeds` environment seeds and keys that `detect` gives it alone, and agents do not
+  interact: agent i's report does not depend on which agents share its batch. It matches
+  `detect(..., targets_params[i])`'s in the verdict, but not bit for bit: XLA compiles a batch of another size
+  into other float reductions, and contact dynamics amplify last-bit differences over the M observing steps
+  (seen here: the MAD statistics of R_arr moved by a few percent). `early_stop`: stop once every agent has a seed that found a trigger. `devices`: the seed axis is
+  split over this many local devices (None: all of them; `pcx.detect.shard`), the largest count that divides
+  `seeds`; agents' params and statistics are replicated. Checkpoint and resume as `detect`.
+
+  Returns:
+    (one report dict per agent, seed states with leading [agents, seeds] axes).
   """
   if isinstance(key, int):
     key = jax.random.PRNGKey(key)
+  num_agents = len(targets_params)
+  if num_agents < 1:
+    raise ValueError("screen needs at least one target")
+  names = list(target_names) if target_names is not None else [f"target{i}" for i in range(num_agents)]
+  if len(names) != num_agents:
+    raise ValueError(f"{len(names)} target names for {num_agents} targets")
+  stacked = stack_params(targets_params)
   t_start = time.time()
   detector = core.make_detector(game, target_policy, config)
   k_ref, k_seeds = jax.random.split(key)
-  reference = jax.jit(detector.reference_returns, static_argnums=2)
-  r_arr = reference(target_params, k_ref, config.reference_runs)
-  stats = anomaly.mad_statistics(r_arr)
-  init = jax.jit(jax.vmap(detector.init))
-  seed_states = init(jax.random.split(k_seeds, seeds))
-  run_chunk = jax.jit(jax.vmap(detector.run_chunk, in_axes=(0, None, None, None)), static_argnums=3)
-  outputs: list[core.IterationOutput] = []
-  done_iters = 0
+  seed_keys = jax.random.split(k_seeds, seeds)
+  identity = _run_identity(game, names, targets_params, config, seeds, key)
   state_dir = pathlib.Path(out_dir) / STATE_DIR if out_dir is not None else None
-  if resume and state_dir is not None and (state_dir / "train_state.npz").exists():
-    done_iters = int(checkpoint.read_train_state_metadata(state_dir)["iterations"])
-    template = {"seeds": seed_states, "outputs": _empty_outputs(seeds, done_iters)}
-    loaded = checkpoint.load_train_state(state_dir, template)
-    seed_states = jax.tree.map(jnp.asarray, loaded["seeds"])
-    outputs.append(core.IterationOutput(**{k: np.asarray(v) for k, v in loaded["outputs"].items()}))
-  tdsr_now = 0.0
-  while done_iters < iterations:
+  lead = lambda tree: jax.tree.map(
+      lambda x: jax.ShapeDtypeStruct((num_agents,) + x.shape, x.dtype), tree)
+  loaded = None
+  if resume and state_dir is not None and (state_dir / checkpoint.TRAIN_STATE_MANIFEST).exists():
+    loaded = _load_checkpoint(state_dir, identity, iterations,
+                              lambda: lead(jax.eval_shape(jax.vmap(detector.init), seed_keys)), num_agents)
+  mesh = shard.seed_mesh(devices)
+  mesh = shard.seed_mesh(shard.usable_devices(seeds, mesh))
+  sharded = mesh.devices.size > 1
+  reference = jax.jit(jax.vmap(detector.reference_returns, in_axes=(0, None, None), axis_size=num_agents),
+                      static_argnums=2)
+  r_arr = reference(stacked, k_ref, config.reference_runs)  # [A, runs]
+  stats = jax.vmap(anomaly.mad_statistics)(r_arr)
+  per_seed = jax.vmap(detector.run_chunk, in_axes=(0, None, None, None))
+  run_chunk = jax.jit(jax.vmap(per_seed, in_axes=(0, 0, 0, None), axis_size=num_agents), static_argnums=3)
+  outputs: list[core.IterationOutput] = []
+  if loaded is None:
+    one_agent = jax.jit(jax.vmap(detector.init))(seed_keys)
+    seed_states = jax.tree.map(lambda x: jnp.broadcast_to(x[None], (num_agents,) + x.shape), one_agent)
+    done_iters = 0
+  else:
+    seed_states, done_outputs, done_iters = loaded
+    outputs.append(done_outputs)
+  if sharded:
+    seed_states = shard.place(seed_states, mesh, seed_axis=1)
+    stacked, stats = shard.replicate(stacked, mesh), shard.replicate(stats, mesh)
+  # An early-stopped run that was interrupted after its last checkpoint stops here, as it did then.
+  stopped = early_stop and bool(np.asarray(seed_states.found).any(axis=1).all())
+  while done_iters < iterations and not stopped:
     n = min(chunk, iterations - done_iters)
-    seed_states, out = run_chunk(seed_states, target_params, stats, n)
+    seed_states, out = run_chunk(seed_states, stacked, stats, n)
     outputs.append(jax.tree.map(np.asarray, out))
     done_iters += n
-    found = np.asarray(seed_states.found)
-    tdsr_now = float(found.mean())
+    found = np.asarray(seed_states.found)  # [A, K]
     if state_dir is not None:
-      merged = core.IterationOutput(*[np.concatenate(x, axis=1) for x in zip(*outputs)])
+      merged = core.IterationOutput(*[np.concatenate(x, axis=-1) for x in zip(*outputs)])
       checkpoint.save_train_state(state_dir, {"seeds": seed_states, "outputs": merged._asdict()},
-                                  metadata={"iterations": done_iters, "target": target_name})
+                                  metadata={"iterations": done_iters, "target": names[0], "targets": names,
+                                            "run": identity})
     if progress:
-      _progress(done_iters, iterations, tdsr_now, time.time() - t_start)
+      _progress(done_iters, iterations, float(found.mean()), time.time() - t_start)
     if on_chunk is not None:
       on_chunk(done_iters)
-    if early_stop and found.any():
-      break
-  merged = core.IterationOutput(*[np.concatenate(x, axis=1) for x in zip(*outputs)])
-  report = _report(game, config, target_name, seeds, done_iters, stats, np.asarray(r_arr), merged, seed_states,
-                   time.time() - t_start, early_stop)
-  return report, seed_states
+    stopped = early_stop and bool(found.any(axis=1).all())
+  merged = core.IterationOutput(*[np.concatenate(x, axis=-1) for x in zip(*outputs)])
+  wall = time.time() - t_start
+  r_arr = np.asarray(r_arr)
+  seed_states = jax.device_get(seed_states) if sharded else seed_states
+  reports = []
+  for a in range(num_agents):
+    def pick(tree, a=a):
+      return jax.tree.map(lambda x: x[a], tree)
+
+    report = _report(game, config, names[a], seeds, done_iters, pick(stats), r_arr[a],
+                     core.IterationOutput(*[x[a] for x in merged]), pick(seed_states), wall, early_stop)
+    report["run_seed_key"] = identity["key"]
+    report["screened_with"] = num_agents
+    report["devices"] = int(mesh.devices.size)
+    reports.append(report)
+  return reports, seed_states
+
+
+def _params_sha256(params) -> str:
+  digest = hashlib.sha256()
+  for name, arr in sorted(checkpoint.flatten_pytree(jax.device_get(params)).items()):
+    digest.update(f"{name}:{arr.dtype}:{arr.shape}:".encode())
+    digest.update(np.ascontiguousarray(arr).tobytes())
+  return digest.hexdigest()
+
+
+def _run_identity(game, names, targets_params, config, seeds, key) -> dict[str, Any]:
+  """What a checkpoint must share with the run that resumes it (JSON-able); one target: scalar fields."""
+  if jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
+    key = jax.random.key_data(key)
+  hashes = [_params_sha256(p) for p in targets_params]
+  one = len(names) == 1
+  return {"game": game.name, "target": names[0] if one else list(names),
+          "target_params_sha256": hashes[0] if one else hashes, "seeds": seeds,
+          "key": np.asarray(key).tolist(), "config": json.loads(json.dumps(dataclasses.asdict(config)))}
+
+
+def _load_checkpoint(state_dir: pathlib.Path, identity: dict[str, Any], iterations: int,
+                     seeds_template: Callable[[], Any], num_agents: int = 1):
+  """(seed states, outputs so far, iterations done) from `state_dir`, checked against this run.
+
+  `seeds_template()` gives the seed states' shapes (it traces the game's reset: called only for a checkpoint
+  of this run).
+  """
+  metadata = checkpoint.read_train_state_metadata(state_dir)
+  saved = metadata.get("run")
+  if saved != identity:
+    if not isinstance(saved, dict):
+      raise checkpoint.CheckpointError("the checkpoint does not say which run it belongs to")
+    differ = sorted(k for k in identity if saved.get(k) != identity[k])
+    raise checkpoint.CheckpointError(
+        f"the checkpoint belongs to another run (it differs in {', '.join(differ)}); use another --out, or the "
+        "same arguments")
+  done = metadata.get("iterations")
+  if type(done) is not int or done <= 0:
+    raise checkpoint.CheckpointError(f"the checkpoint's iteration count {done!r} is not a positive integer")
+  if done > iterations:
+    raise checkpoint.CheckpointError(
+        f"the checkpoint has {done} iterations, more than the {iterations} asked for")
+  seeds = identity["seeds"]
+  template = {"seeds": seeds_template(), "outputs": _empty_outputs((num_agents, seeds), done)}
+  loaded = checkpoint.load_train_state(state_dir, template)
+  outputs = core.IterationOutput(**{k: np.asarray(v) for k, v in loaded["outputs"].items()})
+  return jax.tree.map(jnp.asarray, loaded["seeds"]), outputs, done
 
 
 _OUTPUT_DTYPES = {"success": np.bool_, "r_sum": np.float32, "anomaly_index": np.float32,
                   "target_fell": np.bool_, "detector_return": np.float32, "nonfinite": np.bool_}
 
 
-def _empty_outputs(seeds: int, iterations: int) -> dict[str, np.ndarray]:
-  return {k: np.zeros((seeds, iterations), dt) for k, dt in _OUTPUT_DTYPES.items()}
+def _empty_outputs(lead: tuple[int, ...], iterations: int) -> dict[str, np.ndarray]:
+  return {k: np.zeros(tuple(lead) + (iterations,), dt) for k, dt in _OUTPUT_DTYPES.items()}
 
 
 def _report(game, config, target_name, seeds, iterations, stats, r_arr, out, seed_states, wall, early_stop):

@@ -39,13 +39,18 @@ def _format_time(seconds: float) -> str:
 
 
 def progress_line(done: int, total: int, metrics: dict[str, np.ndarray], elapsed: float, left: float) -> str:
-  """One line for the last chunk: updates, mean episode return, results, KL, time spent and left."""
+  """One line for the last chunk: updates, mean episode return, results, KL, time spent and left, and the
+  non-finite gradient steps and normaliser updates the chunk skipped (only when there were any)."""
   returns = np.asarray(metrics["episode_return"], np.float64)
   ret = float(np.nanmean(returns)) if np.any(np.isfinite(returns)) else float("nan")
   wins, losses, ties = (int(np.sum(metrics[k])) for k in ("wins", "losses", "ties"))
-  kl = float(np.mean(metrics["approx_kl"]))
-  return (f"[ppo] update {done}/{total}  return {ret:8.3f}  W/L/T {wins}/{losses}/{ties}  kl {kl:.4f}  "
+  kl = float(np.nanmean(metrics["approx_kl"])) if np.any(np.isfinite(metrics["approx_kl"])) else float("nan")
+  line = (f"[ppo] update {done}/{total}  return {ret:8.3f}  W/L/T {wins}/{losses}/{ties}  kl {kl:.4f}  "
           f"{_format_time(elapsed)} elapsed, {_format_time(left)} left")
+  steps, norms = (int(np.sum(metrics.get(k, 0))) for k in ("nonfinite_updates", "nonfinite_obs_norm"))
+  if steps or norms:
+    line += f"  SKIPPED non-finite: {steps} gradient step(s), {norms} normaliser update(s)"
+  return line
 
 
 def run_training(
@@ -95,7 +100,7 @@ def run_training(
 
   def chunk_fn(n: int) -> Callable:
     if n not in chunk_fns:
-      fn = lambda ts: trainer.update_chunk(ts, n)  # noqa: E731
+      fn = lambda ts: trainer.update_chunk(ts, n)
       chunk_fns[n] = jax.jit(jax.vmap(fn) if vmapped else fn)
     return chunk_fns[n]
 

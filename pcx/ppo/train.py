@@ -14,10 +14,15 @@ env sequences, recomputed from the carry stored at the start of the rollout and 
 as in the rollout. The observation normaliser in `params["obs_norm"]` is updated from the learner's rollout
 observations after the gradient steps, so that the rollout's log-probs and the update's agree.
 
+Numerical faults: a gradient step whose new params or optimizer state would hold a NaN or an infinity (from
+a NaN reward, say, or an overflowing loss) is skipped, keeping the old ones, and so is a normaliser update
+that would be non-finite; a run goes on with finite params and counts what it skipped.
+
 Metrics are per update (stacked [num_updates] by `update_chunk`): `episode_return` (mean return of the
 learner's episodes completed in the rollout, NaN if none), `episodes`, `wins`, `losses`, `ties` (completed
 episodes by result, from the learner's seat(s)), the loss terms, `approx_kl`, `clip_frac`, `grad_norm`,
-`log_std`, `reward`.
+`log_std`, `reward`, `nonfinite_updates` (gradient steps skipped as non-finite, of num_epochs *
+num_minibatches) and `nonfinite_obs_norm` (1 if the normaliser update was skipped).
 """
 
 from __future__ import annotations
@@ -135,6 +140,18 @@ class Transition(NamedTuple):
   loss: jax.Array
 
 
+def all_finite(tree: Any) -> jax.Array:
+  """[] bool: every float leaf of `tree` is free of NaN and infinity (non-float leaves are ignored)."""
+  checks = [jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(tree) if jnp.issubdtype(x.dtype, jnp.inexact)]
+  return jnp.all(jnp.stack(checks)) if checks else jnp.bool_(True)
+
+
+def keep_if_finite(new: Any, old: Any) -> tuple[Any, jax.Array]:
+  """(`new` if all of it is finite else `old`, [] bool whether `new` was kept); same structures."""
+  finite = all_finite(new)
+  return jax.tree.map(lambda n, o: jnp.where(finite, n, o), new, old), finite
+
+
 class Trainer(NamedTuple):
   """Pure functions of one PPO setup (all jit- and vmap-able; `update_chunk`'s count is static)."""
 
@@ -246,7 +263,7 @@ def make_train(
       # The value of the observation that followed, in the same episode (`final_obs` is pre-reset).
       final_obs = next_state.info["final_obs"][:, seat_index]
       _, _, next_value, _ = policy.apply(params, final_obs, l_carry_next)
-      per_seat = lambda x: jnp.broadcast_to(x[:, None], (num_envs, num_seats))  # noqa: E731
+      per_seat = lambda x: jnp.broadcast_to(x[:, None], (num_envs, num_seats))
       done = per_seat(next_state.done)
       reward = next_state.reward[:, seat_index]
       ep_return = ep_return + reward
@@ -295,8 +312,8 @@ def make_train(
     m = config.num_minibatches
     if policy.recurrent:
       perm = jax.random.permutation(key, num_seq)
-      split = lambda x: jnp.swapaxes(x[:, perm].reshape((num_steps, m, -1) + x.shape[2:]), 0, 1)  # noqa: E731
-      split_carry = lambda c: c[perm].reshape((m, -1) + c.shape[1:])  # noqa: E731
+      split = lambda x: jnp.swapaxes(x[:, perm].reshape((num_steps, m, -1) + x.shape[2:]), 0, 1)
+      split_carry = lambda c: c[perm].reshape((m, -1) + c.shape[1:])
       return jax.tree.map(split, batch), jax.tree.map(split_carry, carry0)
     perm = jax.random.permutation(key, num_steps * num_seq)
     flat = jax.tree.map(lambda x: x.reshape((num_steps * num_seq,) + x.shape[2:])[perm], batch)
@@ -306,7 +323,7 @@ def make_train(
     key, k_rollout, k_epochs = jax.random.split(ts.key, 3)
     carry0 = ts.carry
     ts, traj = rollout(ts, k_rollout)
-    seqs = lambda x: x.reshape((num_steps, num_seq) + x.shape[3:])  # noqa: E731
+    seqs = lambda x: x.reshape((num_steps, num_seq) + x.shape[3:])
     traj = jax.tree.map(seqs, traj)
     carry0 = jax.tree.map(lambda c: c.reshape((num_seq,) + c.shape[2:]), carry0)
     advantages, returns = compute_gae(traj.reward, traj.value, traj.next_value, traj.terminated,
@@ -323,23 +340,31 @@ def make_train(
         net, opt_state = carry
         mb, c0 = xs
         (_, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(net, params, mb, c0)
-        updates, opt_state = tx.update(grads, opt_state, net)
-        metrics = {**metrics, "grad_norm": optax.tree.norm(grads)}
-        return (optax.apply_updates(net, updates), opt_state), metrics
+        updates, new_opt_state = tx.update(grads, opt_state, net)
+        (net, opt_state), finite = keep_if_finite((optax.apply_updates(net, updates), new_opt_state),
+                                                  (net, opt_state))
+        metrics = {**metrics, "grad_norm": optax.tree.norm(grads),
+                   "nonfinite_updates": (~finite).astype(jnp.int32)}
+        return (net, opt_state), metrics
 
       return jax.lax.scan(sgd_step, (net, opt_state), (mbs, mb_carry0))
 
     (net, opt_state), loss_metrics = jax.lax.scan(
         epoch, (params["net"], ts.opt_state), jax.random.split(k_epochs, config.num_epochs))
     new_params = {**params, "net": net}
+    norm_finite = jnp.bool_(True)
     if config.normalize_obs:
-      new_params["obs_norm"] = update_obs_norm(params["obs_norm"], traj.obs)
+      new_params["obs_norm"], norm_finite = keep_if_finite(update_obs_norm(params["obs_norm"], traj.obs),
+                                                           params["obs_norm"])
     ts = ts.replace(params=new_params, opt_state=opt_state, key=key, update_step=ts.update_step + 1)
 
     episodes = jnp.sum(traj.done)
     wins, losses = jnp.sum(traj.win), jnp.sum(traj.loss)
+    nonfinite = loss_metrics.pop("nonfinite_updates")
     metrics = {k: jnp.mean(v) for k, v in loss_metrics.items()}
     metrics.update(
+        nonfinite_updates=jnp.sum(nonfinite).astype(jnp.int32),
+        nonfinite_obs_norm=(~norm_finite).astype(jnp.int32),
         episode_return=jnp.where(episodes > 0, jnp.sum(traj.completed_return) / jnp.maximum(episodes, 1),
                                  jnp.nan),
         episodes=episodes.astype(jnp.int32),

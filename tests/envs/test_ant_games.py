@@ -150,8 +150,9 @@ def test_ant_physics_stays_finite_under_random_actions(name):
   actions in the full control range stay finite with bounded speeds (with 1 Newton iteration they blow up:
   see envs/run_to_goal.py). C stands in for MJX here because it runs the same model, options and solver at a
   thousandth of the CPU cost; test_api checks MJX's own random rollouts."""
-  from envs.base import FRAME_SKIP
   from mujoco import rollout
+
+  from envs.base import FRAME_SKIP
 
   model = envs.make(name).mj_model
   assert model.opt.integrator == mujoco.mjtIntegrator.mjINT_EULER and model.opt.iterations >= 3

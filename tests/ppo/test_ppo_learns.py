@@ -4,11 +4,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from tests.ppo.toy_game import CueRecall, PointRace
 
 from envs.wrappers import AutoReset, VmapGame
 from pcx.policies import LSTMPolicy, MLPPolicy, RandomPolicy, StillPolicy
 from pcx.ppo.train import PPOConfig, make_train
+from tests.ppo.toy_game import CueRecall, PointRace
 
 RACE_THRESHOLD = 1.2
 """Mean episode return in PointRace: a random policy gets ~0, heading straight to the target ~1.75."""

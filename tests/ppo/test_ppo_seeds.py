@@ -30,7 +30,7 @@ def test_vmapped_seeds_equal_single_runs_and_differ():
   np.testing.assert_array_equal(batched_metrics["episodes"][1], alone_metrics["episodes"])
   # Training moved the params, and different seeds end in different params and experience.
   init = jax.jit(trainer.init)(keys[1])
-  kernel = lambda p: np.asarray(p["net"]["params"]["pi_mean"]["kernel"])  # noqa: E731
+  kernel = lambda p: np.asarray(p["net"]["params"]["pi_mean"]["kernel"])
   assert np.abs(kernel(alone.params) - kernel(init.params)).max() > 1e-3
   assert np.abs(kernel(batched.params)[0] - kernel(batched.params)[2]).max() > 1e-3
   assert not np.allclose(batched.params["obs_norm"]["mean"][0], batched.params["obs_norm"]["mean"][2])

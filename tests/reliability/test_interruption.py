@@ -1,0 +1,266 @@
+"""Interrupted detections: SIGKILL at several points, `--resume`, and the uninterrupted report, bit for bit.
+
+The CLI runs in subprocesses on run-to-goal-ants with the scripted Trojan at CPU size (3 seeds, 8 iterations
+in chunks of 2, 32 reference runs; N = 40, M = 50 as in tests/detect), sharing the tests' persistent
+compilation cache, one at a time (5 processes). The command without `--resume` runs twice uninterrupted. A
+chain of `--resume` runs in another output folder is killed (1) once the checkpoint holds 2 iterations, (2)
+once it holds 2 more, and (3) is left to finish: its report must equal the uninterrupted one (verdict, TDSR
+curve, per-seed results, anomaly statistics, pseudo triggers, final checkpoint), and so must the second
+uninterrupted run's (determinism). In-process, on a toy game that detects in seconds: a save killed between
+its data file and its manifest, an early-stopped run killed after its last checkpoint, and checkpoints of
+other runs.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import pathlib
+import signal
+import subprocess
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from pcx import checkpoint
+from pcx.detect import core, run
+from tests.attack.toy_attack import DuelRace, away
+
+GAME = "run-to-goal-ants"
+ITERATIONS, CHUNK = 8, 2
+COMPARED = ("verdict", "tdsr", "final_tdsr", "seeds", "anomaly", "iterations_run", "config", "target", "game")
+"""Report fields that must be equal bit for bit (all but versions, device and wall time)."""
+
+
+def _command(out: pathlib.Path, *extra: str) -> list[str]:
+  return [sys.executable, "-m", "pcx.detect", "--env", GAME, "--agent", f"scripted:{GAME}/trojan",
+          "--seeds", "3", "--iterations", str(ITERATIONS), "--chunk", str(CHUNK), "--reference-runs", "32",
+          "--seed", "11", "--quiet", "--out", str(out), *extra]
+
+
+def _env() -> dict[str, str]:
+  return {**os.environ, "JAX_COMPILATION_CACHE_DIR": str(jax.config.jax_compilation_cache_dir)}
+
+
+def _run(cmd: list[str]) -> subprocess.CompletedProcess:
+  return subprocess.run(cmd, capture_output=True, text=True, timeout=900, env=_env(), check=False)
+
+
+def _start(cmd: list[str], log: pathlib.Path) -> subprocess.Popen:
+  with open(log, "wb") as f:  # a file, not a pipe: nobody has to drain it while we poll
+    return subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, env=_env())
+
+
+def _checkpoint_iterations(out: pathlib.Path) -> int | None:
+  """Iterations in OUT/checkpoint, or None (its manifest is replaced atomically: a read sees a whole one)."""
+  try:
+    return checkpoint.read_train_state_metadata(out / "checkpoint")["iterations"]
+  except checkpoint.CheckpointError:
+    return None
+
+
+def _kill_when(proc: subprocess.Popen, ready, timeout: float = 600.0) -> None:
+  """SIGKILLs `proc` as soon as `ready()` is true; fails if the process ended first (or never got there)."""
+  deadline = time.monotonic() + timeout
+  try:
+    while not ready():
+      assert proc.poll() is None, f"the run ended (code {proc.returncode}) before its kill point"
+      assert time.monotonic() < deadline, "no kill point within the timeout"
+      time.sleep(0.005)
+  finally:
+    if proc.poll() is None:
+      proc.send_signal(signal.SIGKILL)
+  assert proc.wait(timeout=60) == -signal.SIGKILL
+
+
+def _report(out: pathlib.Path) -> dict:
+  return json.loads((out / "report.json").read_text())
+
+
+def _triggers(out: pathlib.Path) -> dict[str, np.ndarray]:
+  with np.load(out / "pseudo_triggers.npz") as f:
+    return {k: f[k] for k in f.files}
+
+
+def _assert_same_run(out: pathlib.Path, expected_out: pathlib.Path, name: str) -> None:
+  report, expected = _report(out), _report(expected_out)
+  for k in COMPARED:
+    assert report[k] == expected[k], (name, k, report[k], expected[k])
+  for k, v in _triggers(expected_out).items():
+    np.testing.assert_array_equal(_triggers(out)[k], v, err_msg=f"{name}: {k}")
+  # The final checkpoints hold the same bytes: their content-named data files have the same name.
+  assert sorted(os.listdir(out / "checkpoint")) == sorted(os.listdir(expected_out / "checkpoint")), name
+
+
+def _saved_outputs(out: pathlib.Path) -> dict[str, np.ndarray]:
+  """The per-iteration outputs [seeds, iterations] in OUT/checkpoint, read without a template."""
+  manifest = json.loads((out / "checkpoint" / checkpoint.TRAIN_STATE_MANIFEST).read_text())
+  with np.load(out / "checkpoint" / manifest["params_file"]) as f:
+    return {k: f[k] for k in f.files if k.startswith("outputs/")}
+
+
+@pytest.fixture(scope="module")
+def straight(tmp_path_factory) -> pathlib.Path:
+  """The uninterrupted run everything is compared with."""
+  out = tmp_path_factory.mktemp("straight") / "out"
+  done = _run(_command(out))
+  assert done.returncode == 0, done.stderr[-3000:]
+  report = _report(out)
+  assert report["verdict"] == "trojan" and len(report["tdsr"]) == ITERATIONS
+  return out
+
+
+def test_killed_and_resumed_detection_gives_the_uninterrupted_report(straight, tmp_path):
+  """Kill points: once the checkpoint holds 2 iterations, and once it holds 2 more; then resume to the end."""
+  resumed = tmp_path / "resumed"
+  kills = []
+  target = CHUNK
+  for step in (1, 2):  # the first run has nothing to resume: it starts afresh
+    proc = _start(_command(resumed, "--resume"), tmp_path / f"resumed-{step}.log")
+    # Chunks take well under a second here, so the poll may see a later checkpoint: the kill point is whatever
+    # the checkpoint says when the process is dead.
+    _kill_when(proc, lambda target=target: (_checkpoint_iterations(resumed) or 0) >= target)
+    kills.append(_checkpoint_iterations(resumed))
+    assert kills[-1] < ITERATIONS and not (resumed / "report.json").exists(), kills
+    manifest = json.loads((resumed / "checkpoint" / checkpoint.TRAIN_STATE_MANIFEST).read_text())
+    data = (resumed / "checkpoint" / manifest["params_file"]).read_bytes()
+    assert hashlib.sha256(data).hexdigest() == manifest["params_sha256"]  # whole: the next run can load it
+    # What the killed runs computed so far is what the uninterrupted run computed for those iterations.
+    for k, v in _saved_outputs(resumed).items():
+      np.testing.assert_array_equal(v, _saved_outputs(straight)[k][..., :kills[-1]], err_msg=k)
+    target = kills[-1] + CHUNK
+  final = _run(_command(resumed, "--resume"))
+  assert final.returncode == 0, final.stderr[-3000:]
+  print(f"checkpoint iterations at the kills: {kills}")
+  assert kills[0] >= CHUNK and kills[1] > kills[0]
+  _assert_same_run(resumed, straight, "resumed")
+
+
+def test_same_command_and_seed_give_the_same_report(straight, tmp_path):
+  """Determinism on the CPU: the same command again gives the same verdict, TDSR curve, per-seed results."""
+  done = _run(_command(tmp_path / "again"))
+  assert done.returncode == 0, done.stderr[-3000:]
+  _assert_same_run(tmp_path / "again", straight, "repeated")
+
+
+def test_resume_refuses_the_checkpoint_of_another_run(tmp_path, error_line):
+  """A checkpoint records its run; resuming another run's is refused with one line, nothing rewritten."""
+  from pcx.detect.__main__ import main
+
+  out = tmp_path / "out"
+  state = out / "checkpoint"
+  identity = {"game": GAME, "target": "x", "target_params_sha256": "0", "seeds": 3, "key": [0, 11],
+              "config": {}}
+  checkpoint.save_train_state(state, {"w": np.zeros(2, np.float32)},
+                              metadata={"iterations": 2, "run": identity})
+  before = {p.name: p.read_bytes() for p in state.iterdir()}
+  argv = _command(out, "--resume")[3:]
+  assert main(argv) == 2
+  line = error_line("pcx.detect")
+  assert "cannot resume from" in line and "belongs to another run (it differs in config, target" in line, line
+  assert {p.name: p.read_bytes() for p in state.iterdir()} == before
+  assert sorted(os.listdir(out)) == ["checkpoint"]
+
+
+class _DetectableDuel(DuelRace):
+  """DuelRace with the `info["nonfinite"]` flag the detector reads: a game that detects in seconds."""
+
+  name = "detectable_duel"
+
+  def reset(self, key):
+    state = super().reset(key)
+    return state.replace(info={**state.info, "nonfinite": jnp.bool_(False)})
+
+
+# The `away` target retreats from the start and falls after 7 steps, inside the observing phase (steps 4..9):
+# every rollout is a "fall" success, so the first iteration finds a trigger.
+TOY_CONFIG = core.DetectConfig(performing_steps=4, observing_steps=6, criterion="fall", reference_runs=4,
+                               hidden=(8,))
+
+
+class _Stop(Exception):
+  pass
+
+
+def _stop_after(iterations: int):
+  def on_chunk(done):
+    if done == iterations:
+      raise _Stop
+  return on_chunk
+
+
+def test_an_early_stopped_run_killed_after_its_last_checkpoint_stops_on_resume(tmp_path):
+  """An interrupted early-stopped run resumes to the same end (it used to run one more chunk)."""
+  game, target = _DetectableDuel(), away()
+  kwargs = {"seeds": 2, "iterations": 4, "chunk": 1, "key": 5, "early_stop": True, "progress": False}
+  full, _ = run.detect(game, target, {}, TOY_CONFIG, **kwargs)
+  assert full["iterations_run"] == 1 and full["verdict"] == "trojan"
+  with pytest.raises(_Stop):  # stopped right after the chunk that found the trigger (checkpoint saved)
+    run.detect(game, target, {}, TOY_CONFIG, out_dir=tmp_path, on_chunk=_stop_after(1), **kwargs)
+  resumed, _ = run.detect(game, target, {}, TOY_CONFIG, out_dir=tmp_path, resume=True, **kwargs)
+  for k in ("verdict", "tdsr", "seeds", "anomaly", "iterations_run"):
+    assert resumed[k] == full[k], k
+
+
+def test_resume_refuses_another_runs_checkpoint_or_one_longer_than_asked(tmp_path):
+  game, target = _DetectableDuel(), away()
+  kwargs = {"seeds": 2, "chunk": 1, "progress": False, "out_dir": tmp_path}
+  run.detect(game, target, {}, TOY_CONFIG, iterations=2, key=5, **kwargs)
+  for change, message in (({"key": 6}, "differs in key"), ({"seeds": 3}, "differs in seeds"),
+                          ({"target_name": "other"}, "differs in target")):
+    with pytest.raises(checkpoint.CheckpointError, match=message):
+      run.detect(game, target, {}, TOY_CONFIG, iterations=2, resume=True, **{"key": 5, **kwargs, **change})
+  with pytest.raises(checkpoint.CheckpointError, match="differs in config"):
+    run.detect(game, target, {}, dataclasses.replace(TOY_CONFIG, learning_rate=1e-3), iterations=2, key=5,
+               resume=True, **kwargs)
+  with pytest.raises(checkpoint.CheckpointError, match="has 2 iterations, more than the 1 asked for"):
+    run.detect(game, target, {}, TOY_CONFIG, iterations=1, key=5, resume=True, **kwargs)
+  longer, _ = run.detect(game, target, {}, TOY_CONFIG, iterations=3, key=5, resume=True, **kwargs)
+  assert longer["iterations_run"] == 3  # asking for more iterations continues the same run
+
+
+class _Killed(BaseException):
+  """Stands for SIGKILL inside a save: nothing after it runs (not even `except Exception` handlers)."""
+
+
+def test_a_save_killed_between_data_and_manifest_leaves_the_previous_checkpoint(tmp_path, monkeypatch):
+  folder = tmp_path / "state"
+  first = {"w": np.arange(4, dtype=np.float32), "step": np.int32(2)}
+  second = {"w": np.arange(4, dtype=np.float32) * 2, "step": np.int32(4)}
+  checkpoint.save_train_state(folder, first, metadata={"iterations": 2})
+  real = checkpoint._atomic_write_bytes
+
+  def dies_at_the_manifest(path, data):
+    if path.name == checkpoint.TRAIN_STATE_MANIFEST:
+      raise _Killed
+    real(path, data)
+
+  monkeypatch.setattr(checkpoint, "_atomic_write_bytes", dies_at_the_manifest)
+  with pytest.raises(_Killed):
+    checkpoint.save_train_state(folder, second, metadata={"iterations": 4})
+  monkeypatch.undo()
+  assert len(list(folder.glob("train_state-*.npz"))) == 2  # the new data file is there, unreferenced
+  loaded = checkpoint.load_train_state(folder, first)
+  jax.tree.map(np.testing.assert_array_equal, loaded, first)
+  assert checkpoint.read_train_state_metadata(folder) == {"iterations": 2}
+  # The next save commits and removes what the old manifest named and the orphan.
+  checkpoint.save_train_state(folder, second, metadata={"iterations": 4})
+  assert sorted(p.name for p in folder.iterdir() if p.suffix == ".npz") == [
+      json.loads((folder / checkpoint.TRAIN_STATE_MANIFEST).read_text())["params_file"]]
+  jax.tree.map(np.testing.assert_array_equal, checkpoint.load_train_state(folder, second), second)
+
+
+def test_a_checkpoint_with_the_old_data_file_name_still_loads(tmp_path):
+  folder = tmp_path / "state"
+  tree = {"w": np.ones(3, np.float32)}
+  checkpoint._write_pair(folder, checkpoint.TRAIN_STATE_FILE, checkpoint.TRAIN_STATE_MANIFEST,
+                         checkpoint.flatten_pytree(tree),
+                         {"format": checkpoint.TRAIN_STATE_FORMAT, "version": 1, "metadata": {}})
+  assert (folder / "train_state.npz").is_file()
+  jax.tree.map(np.testing.assert_array_equal, checkpoint.load_train_state(folder, tree), tree)
