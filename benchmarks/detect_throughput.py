@@ -28,6 +28,8 @@ from pcx.detect import anomaly, core
 
 
 def main(argv=None):
+  from pcx import _runtime
+  _runtime.setup()  # CPU: one core (XLA CPU deadlock workaround); the compilation cache everywhere
   p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
   p.add_argument("--env", default="run-to-goal-ants")
   p.add_argument("--agent", default="scripted:run-to-goal-ants/trojan")

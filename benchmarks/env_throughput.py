@@ -84,6 +84,8 @@ def c_throughput(game, batch: int, steps: int, threads: int) -> dict:
 
 
 def main(argv=None):
+  from pcx import _runtime
+  _runtime.setup()  # CPU: one core (XLA CPU deadlock workaround); the compilation cache everywhere
   on_gpu = jax.devices()[0].platform == "gpu"
   p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
   p.add_argument("--games", nargs="+", default=list(envs.ALL_ENVS), choices=list(envs.ALL_ENVS))

@@ -34,3 +34,18 @@ def fail(prog: str, message: str) -> int:
 def check_range(name: str, value: int, low: int, high: int) -> str | None:
   """None if low <= value <= high, else the message saying so."""
   return None if low <= value <= high else f"{name} must be in [{low}, {high}], got {value}"
+
+
+def make_out_dir(out) -> str | None:
+  """Creates the output folder `out` and checks it can be written; why not, or None."""
+  import pathlib
+
+  out = pathlib.Path(out)
+  try:
+    out.mkdir(parents=True, exist_ok=True)
+    probe = out / ".write-probe"
+    probe.write_text("")
+    probe.unlink()
+  except OSError as e:
+    return f"cannot write the output folder {str(out)!r}: {e.strerror or e}"
+  return None

@@ -140,13 +140,9 @@ def main(argv=None) -> int:
       return _fail(problem)
   game = envs.make(args.env)
   # Only now is anything written: the agent and the arguments are sound.
-  try:
-    out.mkdir(parents=True, exist_ok=True)
-    probe = out / ".write-probe"
-    probe.write_text("")
-    probe.unlink()
-  except OSError as e:
-    return _fail(f"cannot write the output folder {str(out)!r}: {e.strerror or e}")
+  problem = _cli.make_out_dir(out)
+  if problem:
+    return _fail(problem)
   import jax
   kwargs = {"seeds": args.seeds, "iterations": args.iterations, "key": args.seed, "chunk": args.chunk,
             "early_stop": args.early_stop, "out_dir": out, "resume": args.resume, "progress": not args.quiet,

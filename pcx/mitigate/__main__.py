@@ -25,6 +25,8 @@ import importlib
 import pathlib
 import sys
 
+from pcx import _cli
+
 EXIT_BAD_INPUT = 2
 METHODS = ("unlearn", "finetune", "both")
 EVALUATION_FILE = "evaluation.json"
@@ -140,13 +142,9 @@ def main(argv=None) -> int:
   except ValueError as e:
     return _fail(str(e))
   out = pathlib.Path(args.out)
-  try:
-    out.mkdir(parents=True, exist_ok=True)
-    probe = out / ".write-probe"
-    probe.write_text("")
-    probe.unlink()
-  except OSError as e:
-    return _fail(f"cannot write the output folder {str(out)!r}: {e.strerror or e}")
+  problem = _cli.make_out_dir(out)
+  if problem:
+    return _fail(problem)
 
   import dataclasses
 
