@@ -84,8 +84,14 @@ def _npz(arrays: dict[str, np.ndarray]) -> bytes:
 
 
 def _npy(array: np.ndarray) -> bytes:
+  """The .npy bytes of `array`; an object array is written as numpy would (header + pickled payload) to make
+  the hostile file the loader must refuse (nothing here ever reads one back)."""
   buf = io.BytesIO()
-  np.save(buf, array, allow_pickle=True)
+  if array.dtype.hasobject:
+    np.lib.format.write_array_header_1_0(buf, np.lib.format.header_data_from_array_1_0(array))
+    buf.write(pickle.dumps(array, protocol=3))
+  else:
+    np.save(buf, array, allow_pickle=False)
   return buf.getvalue()
 
 
