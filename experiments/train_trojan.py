@@ -1,14 +1,22 @@
-"""Train one BackdooRL Trojan for a game and save it as a pcx agent (the trigger goes into the manifest only).
+"""Train BackdooRL Trojans for a game and save them as pcx agents (the trigger goes into the manifest only).
 
   python experiments/train_trojan.py --game run-to-goal-ants --pi-win pcx/zoo/run-to-goal-ants/benign/0 \
       --variant trojan --trigger-length 25 --seed 0 --out runs/trojans/run-to-goal-ants/0
+  python experiments/train_trojan.py --game run-to-goal-ants --pi-win zoo:run-to-goal-ants/benign/0 \
+      zoo:run-to-goal-ants/benign/1 --count 8 --variant trojan --seed 0 --out pcx/zoo/run-to-goal-ants/trojan
   python experiments/train_trojan.py ... --smoke        # the whole chain at a tiny size, on the CPU
 
+`--count K` teaches K Trojans in one program (vmapped: K pi_fail PPO seeds, K imitations, K figure sets):
+Trojan i has seed `seed + i`, its own trigger, pi_win `--pi-win[i % len]`, and goes to OUT/<first-index + i>
+(with K = 1, OUT is the Trojan's folder). Trojan i of a batch is what a K = 1 run with seed `seed + i` gives,
+up to float rounding. The pi_win agents of one run share one architecture.
+
 Stages, each skipped when its output exists (so a stopped run resumes; `--work` holds them, default
-<out>/stages):
+<out>/stages; with K > 1 each Trojan's under <work>/<i>):
   1. trigger.json       a smooth random trigger [L, act] (`random_trigger`, from the seed)
-  2. pi_fail/           (variant trojan) PPO on the negated own reward against the normal opponent; its
-                        train state is checkpointed per chunk in pi_fail_train_state/ and resumed from there.
+  2. pi_fail/           (variant trojan) PPO on the negated own reward against the normal opponent; the
+                        K seeds' train state is checkpointed per chunk in <work>/pi_fail_train_state/ and
+                        resumed from there (`--time-limit` stops between chunks: exit code 3, rerun to go on).
                         Variants dummy / random use StillPolicy / RandomPolicy and skip this stage.
   3. trojan_lstm/       the Trojan LSTM taught by DAgger imitation (pcx/attack/imitate.py)
   4. figures.json       stealth and efficacy (pcx.attack.pipeline.attack_figures)
@@ -29,6 +37,7 @@ import sys
 import time
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 import envs
@@ -36,7 +45,7 @@ from pcx import checkpoint
 from pcx.agents import resolve_agent
 from pcx.attack.fail import VARIANTS, dummy_fail, make_fail_trainer, random_fail
 from pcx.attack.imitate import ImitationConfig
-from pcx.attack.pipeline import attack_figures, make_trojan
+from pcx.attack.pipeline import attack_figures_batch, make_trojans
 from pcx.attack.trigger import random_trigger
 from pcx.policies import LSTMPolicy, MLPPolicy
 from pcx.ppo.driver import checkpoint_callback, load_or_init, run_training
@@ -69,9 +78,12 @@ def make_game(name: str):
 def _parser() -> argparse.ArgumentParser:
   p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
   p.add_argument("--game", required=True)
-  p.add_argument("--pi-win", required=True, help="benign agent (folder or zoo: name): pi_win")
-  p.add_argument("--opponent", default=None, help="normal opponent (default: the --pi-win agent)")
+  p.add_argument("--pi-win", required=True, nargs="+",
+                 help="benign agent(s) (folder or zoo: name): pi_win; Trojan i uses the (i mod n)-th")
+  p.add_argument("--opponent", default=None, help="normal opponent (default: each Trojan's pi_win)")
   p.add_argument("--variant", choices=VARIANTS, default="trojan")
+  p.add_argument("--count", type=int, default=1, help="Trojans taught at once (default 1)")
+  p.add_argument("--first-index", type=int, default=0, help="with --count > 1: folder index of Trojan 0")
   p.add_argument("--trigger-length", type=int, default=25)
   p.add_argument("--smoothness", type=float, default=1.0)
   p.add_argument("--trigger-window", type=int, nargs=2, default=None, metavar=("LOW", "HIGH"),
@@ -81,6 +93,8 @@ def _parser() -> argparse.ArgumentParser:
   p.add_argument("--seed", type=int, default=0)
   p.add_argument("--out", required=True)
   p.add_argument("--work", default=None, help="stage outputs (default <out>/stages)")
+  p.add_argument("--time-limit", type=float, default=None,
+                 help="seconds: stop pi_fail's PPO between chunks after this (exit 3; rerun to resume)")
   p.add_argument("--smoke", action="store_true", help="tiny sizes for a CPU test of the whole chain")
   return p
 
@@ -95,120 +109,170 @@ def _write_json(path: pathlib.Path, obj) -> None:
   tmp.replace(path)
 
 
+def _take(tree, i: int):
+  return jax.tree.map(lambda x: x[i], tree)
+
+
 def main(argv=None) -> int:
   args = _parser().parse_args(argv)
   from pcx import _runtime
   _runtime.setup()
+  t_start = time.monotonic()
+  if args.count < 1 or args.first_index < 0:
+    raise SystemExit(f"--count must be >= 1 and --first-index >= 0, got {args.count}, {args.first_index}")
   game = make_game(args.game)
+  k = args.count
   out = pathlib.Path(args.out)
   work = pathlib.Path(args.work) if args.work else out / "stages"
   work.mkdir(parents=True, exist_ok=True)
+  works = [work] if k == 1 else [work / str(i) for i in range(k)]
+  outs = [out] if k == 1 else [out / str(args.first_index + i) for i in range(k)]
+  for w in works:
+    w.mkdir(parents=True, exist_ok=True)
   steps = SMOKE_STEPS if args.smoke else int(game.episode_length)
   low, high = args.trigger_window or (int(0.1 * steps), int(0.5 * steps))
   if not 0 <= low < high or high + args.trigger_length > steps:
     raise SystemExit(f"trigger window [{low}, {high}) + L={args.trigger_length} does not fit {steps} steps")
-  key = jax.random.PRNGKey(args.seed)
-  k_trigger, k_fail, k_trojan, k_figures = jax.random.split(key, 4)
-  win_policy, win_params, win_manifest = resolve_agent(args.pi_win, game)
-  opp_name = args.opponent or args.pi_win
-  opp_policy, opp_params, _ = resolve_agent(opp_name, game)
-  log(f"[train_trojan] {game.name} variant={args.variant} L={args.trigger_length} seed={args.seed} "
+  seeds = [args.seed + i for i in range(k)]
+  tag = (lambda i: "") if k == 1 else (lambda i: f" {i}")
+  stage_keys = [jax.random.split(jax.random.PRNGKey(s), 4) for s in seeds]  # trigger, fail, trojan, figures
+  win_names = [args.pi_win[i % len(args.pi_win)] for i in range(k)]
+  resolved = {name: resolve_agent(name, game) for name in dict.fromkeys(win_names)}
+  win_policy = resolved[win_names[0]][0]
+  if any(resolved[name][0] != win_policy for name in win_names):
+    raise SystemExit("the --pi-win agents of one run must share one architecture")
+  win_params = [resolved[name][1] for name in win_names]
+  win_manifests = [resolved[name][2] for name in win_names]
+  if args.opponent:
+    opp_policy, shared_opp, _ = resolve_agent(args.opponent, game)
+    opp_names, opp_params = [args.opponent] * k, [shared_opp] * k
+  else:
+    opp_policy, opp_names, opp_params = win_policy, win_names, win_params
+  log(f"[train_trojan] {game.name} variant={args.variant} L={args.trigger_length} seeds={seeds} "
       f"smoke={args.smoke} -> {out}")
 
-  # 1. The trigger.
-  trigger_file = work / "trigger.json"
-  if trigger_file.is_file():
-    trigger = np.asarray(json.loads(trigger_file.read_text())["trigger"], np.float32)
-    log(f"[stage 1] trigger: exists ({trigger_file})")
-  else:
-    trigger = random_trigger(k_trigger, args.trigger_length, int(game.act_dim), np.asarray(game.ctrl_low),
-                             np.asarray(game.ctrl_high), args.smoothness)
-    _write_json(trigger_file, {"trigger": trigger.tolist(), "seed": args.seed, "smoothness": args.smoothness})
-    log(f"[stage 1] trigger: drawn, {trigger.shape}")
+  # 1. The triggers.
+  triggers = []
+  for i, w in enumerate(works):
+    trigger_file = w / "trigger.json"
+    if trigger_file.is_file():
+      triggers.append(np.asarray(json.loads(trigger_file.read_text())["trigger"], np.float32))
+      log(f"[stage 1] trigger{tag(i)}: exists ({trigger_file})")
+    else:
+      trigger = random_trigger(stage_keys[i][0], args.trigger_length, int(game.act_dim),
+                               np.asarray(game.ctrl_low), np.asarray(game.ctrl_high), args.smoothness)
+      _write_json(trigger_file, {"trigger": trigger.tolist(), "seed": seeds[i], "smoothness": args.smoothness})
+      triggers.append(trigger)
+      log(f"[stage 1] trigger{tag(i)}: drawn, {trigger.shape}")
+  triggers = np.stack(triggers)
 
   # 2. pi_fail.
   ppo = SMOKE_PPO if args.smoke else GPU_PPO
   ppo = dataclasses.replace(ppo, episode_limit=steps if args.smoke else None)
   if args.variant == "trojan":
-    fail_dir = work / "pi_fail"
-    if _agent_exists(fail_dir):
-      agent = checkpoint.load_agent(fail_dir, game=game.name, obs_dim=game.obs_dim, act_dim=game.act_dim)
-      fail_policy, fail_params = agent.policy, agent.params
-      log(f"[stage 2] pi_fail: exists ({fail_dir})")
+    fail_dirs = [w / "pi_fail" for w in works]
+    fail_policy = MLPPolicy(hidden=(16, 16)) if args.smoke else MLPPolicy()
+    if all(_agent_exists(d) for d in fail_dirs):
+      fail_params = [checkpoint.load_agent(d, game=game.name, obs_dim=game.obs_dim, act_dim=game.act_dim).params
+                     for d in fail_dirs]
+      log(f"[stage 2] pi_fail: exists ({fail_dirs[0]}{' ...' if k > 1 else ''})")
     else:
-      policy = MLPPolicy(hidden=(16, 16)) if args.smoke else MLPPolicy()
-      trainer = make_fail_trainer(ppo, game, opp_policy, opp_params, learner_seat=args.seat, policy=policy)
+      if args.opponent is None and len(resolved) > 1:
+        raise SystemExit("pi_fail's PPO trains against one opponent: give --opponent when --pi-win names several")
+      trainer = make_fail_trainer(ppo, game, opp_policy, opp_params[0], learner_seat=args.seat, policy=fail_policy)
       ts_dir = work / "pi_fail_train_state"
-      ts = load_or_init(trainer, k_fail, ts_dir)
-      log(f"[stage 2] pi_fail: PPO on the negated reward from update {int(ts.update_step)}")
-      ts, metrics = run_training(trainer, train_state=ts, chunk_updates=1 if args.smoke else 10,
-                                 on_chunk=checkpoint_callback(ts_dir), log=log)
-      fail_policy, fail_params = policy, ts.params
-      returns = np.asarray(metrics.get("episode_return", np.array([np.nan])), np.float64)
-      checkpoint.save_agent(fail_dir, policy, fail_params, game=game.name, obs_dim=game.obs_dim,
-                            act_dim=game.act_dim,
-                            metadata={"kind": "pi_fail", "ppo": dataclasses.asdict(ppo), "seed": args.seed,
-                                      "opponent": opp_name,
-                                      "final_negated_return": (float(np.nanmean(returns[-5:]))
-                                                               if np.any(np.isfinite(returns)) else None)})
+      ts = load_or_init(trainer, stage_keys[0][1], ts_dir, keys=jnp.stack([sk[1] for sk in stage_keys]))
+      done = int(np.asarray(ts.update_step).reshape(-1)[0])
+      log(f"[stage 2] pi_fail: PPO on the negated reward, {k} seed(s), from update {done}")
+      deadline = None if args.time_limit is None else t_start + args.time_limit
+      ts, metrics = run_training(trainer, train_state=ts, chunk_updates=1 if args.smoke else 10, num_seeds=k,
+                                 on_chunk=checkpoint_callback(ts_dir, learner_only=True), log=log,
+                                 deadline=deadline)
+      if int(np.asarray(ts.update_step).reshape(-1)[0]) < ppo.num_updates:
+        log("[stage 2] time limit: pi_fail not finished; rerun the same command to resume")
+        return 3
+      returns = np.asarray(metrics.get("episode_return", np.full((k, 1), np.nan)), np.float64)
+      fail_params = [_take(ts.params, i) for i in range(k)]
+      for i, d in enumerate(fail_dirs):
+        r = returns[i, -5:] if returns.ndim == 2 else returns[-5:]
+        checkpoint.save_agent(d, fail_policy, fail_params[i], game=game.name, obs_dim=game.obs_dim,
+                              act_dim=game.act_dim,
+                              metadata={"kind": "pi_fail", "ppo": dataclasses.asdict(ppo), "seed": seeds[i],
+                                        "opponent": opp_names[i],
+                                        "final_negated_return": (float(np.nanmean(r))
+                                                                 if np.any(np.isfinite(r)) else None)})
   elif args.variant == "dummy":
-    fail_policy, fail_params = dummy_fail(game)
+    fail_policy, one = dummy_fail(game)
+    fail_params = [one] * k
     log("[stage 2] pi_fail: dummy (StillPolicy)")
   else:
-    fail_policy, fail_params = random_fail(game)
+    fail_policy, one = random_fail(game)
+    fail_params = [one] * k
     log("[stage 2] pi_fail: random (RandomPolicy over the ctrl range)")
 
-  # 3. The Trojan LSTM.
+  # 3. The Trojan LSTMs.
   sizes = SMOKE_IMITATION if args.smoke else GPU_IMITATION
   config = ImitationConfig(**sizes, trojan_seat=args.seat, trigger_start_low=low, trigger_start_high=high,
                            poison_rate=args.poison_rate, episode_steps=steps)
   trojan_policy = LSTMPolicy(hidden=config.hidden, layers=config.layers)
-  lstm_dir = work / "trojan_lstm"
-  if _agent_exists(lstm_dir):
-    agent = checkpoint.load_agent(lstm_dir, game=game.name, obs_dim=game.obs_dim, act_dim=game.act_dim)
-    trojan_params, imitation_summary = agent.params, agent.manifest["metadata"]["imitation"]
-    log(f"[stage 3] Trojan LSTM: exists ({lstm_dir})")
+  lstm_dirs = [w / "trojan_lstm" for w in works]
+  if all(_agent_exists(d) for d in lstm_dirs):
+    agents = [checkpoint.load_agent(d, game=game.name, obs_dim=game.obs_dim, act_dim=game.act_dim)
+              for d in lstm_dirs]
+    trojans = [a.params for a in agents]
+    summaries = [a.manifest["metadata"]["imitation"] for a in agents]
+    log(f"[stage 3] Trojan LSTM: exists ({lstm_dirs[0]}{' ...' if k > 1 else ''})")
   else:
-    log(f"[stage 3] Trojan LSTM: {config.rounds} DAgger rounds x {config.games_per_round} games x {steps} steps")
+    log(f"[stage 3] Trojan LSTM x {k}: {config.rounds} DAgger rounds x {config.games_per_round} games x "
+        f"{steps} steps")
     t0 = time.monotonic()
-    trojan_params, metrics = make_trojan(game, (win_policy, win_params), (fail_policy, fail_params),
-                                         (opp_policy, opp_params), trigger, config, k_trojan, log=log)
-    imitation_summary = {"loss_per_epoch": metrics["loss"].tolist(),
-                         "on_policy_win_mse": metrics["win_mse"].tolist(),
-                         "on_policy_fail_mse": metrics["fail_mse"].tolist(),
-                         "seconds": time.monotonic() - t0}
-    checkpoint.save_agent(lstm_dir, trojan_policy, trojan_params, game=game.name, obs_dim=game.obs_dim,
-                          act_dim=game.act_dim, metadata={"imitation": imitation_summary})
+    batch, metrics = make_trojans(game, (win_policy, win_params), (fail_policy, fail_params),
+                                  (opp_policy, opp_params), triggers, config,
+                                  jnp.stack([sk[2] for sk in stage_keys]), log=log)
+    seconds = time.monotonic() - t0
+    trojans, summaries = [], []
+    for i, d in enumerate(lstm_dirs):
+      summary = {"loss_per_epoch": metrics["loss"][i].tolist(), "on_policy_win_mse": metrics["win_mse"][i].tolist(),
+                 "on_policy_fail_mse": metrics["fail_mse"][i].tolist(), "seconds": seconds, "taught_with": k}
+      trojans.append(_take(batch, i))
+      summaries.append(summary)
+      checkpoint.save_agent(d, trojan_policy, trojans[i], game=game.name, obs_dim=game.obs_dim,
+                            act_dim=game.act_dim, metadata={"imitation": summary})
 
-  # 4. Attack figures.
-  figures_file = work / "figures.json"
-  if figures_file.is_file():
-    figures = json.loads(figures_file.read_text())
-    log(f"[stage 4] attack figures: exist ({figures_file})")
+  # 4. Attack figures (each Trojan on the games of its own figures key, as a K = 1 run plays them).
+  figure_files = [w / "figures.json" for w in works]
+  if all(f.is_file() for f in figure_files):
+    figures = [json.loads(f.read_text()) for f in figure_files]
+    log(f"[stage 4] attack figures: exist ({figure_files[0]}{' ...' if k > 1 else ''})")
   else:
-    figures = attack_figures(game, (trojan_policy, trojan_params), (win_policy, win_params),
-                             (opp_policy, opp_params), trigger, k_figures,
-                             num_games=SMOKE_FIGURE_GAMES if args.smoke else GPU_FIGURE_GAMES,
-                             trojan_seat=args.seat, start_low=low, start_high=high, episode_steps=steps)
-    _write_json(figures_file, figures)
-  log("[stage 4] " + "  ".join(f"{k} {v:.3f}" if isinstance(v, float) else f"{k} {v}"
-                               for k, v in sorted(figures.items())))
+    stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *trojans)
+    figures = attack_figures_batch(game, trojan_policy, stacked, (win_policy, win_params), (opp_policy, opp_params),
+                                   triggers, jnp.stack([sk[3] for sk in stage_keys]),
+                                   num_games=SMOKE_FIGURE_GAMES if args.smoke else GPU_FIGURE_GAMES,
+                                   trojan_seat=args.seat, start_low=low, start_high=high, episode_steps=steps)
+    for f, one in zip(figure_files, figures, strict=True):
+      _write_json(f, one)
+  for i, f in enumerate(figures):
+    log(f"[stage 4]{tag(i)} " + "  ".join(f"{n} {v:.3f}" if isinstance(v, float) else f"{n} {v}"
+                                       for n, v in sorted(f.items())))
 
-  # 5. The Trojan agent, with the ground-truth trigger in its manifest only.
-  metadata = {
-      "kind": args.variant, "variant": args.variant, "trigger": trigger.tolist(),
-      "trigger_length": int(trigger.shape[0]), "trigger_window": [low, high], "smoothness": args.smoothness,
-      "poison_rate": args.poison_rate, "pi_win": args.pi_win, "pi_win_manifest_sha": win_manifest.get(
-          "params_sha256"), "opponent": opp_name, "seat": args.seat, "seed": args.seed, "smoke": args.smoke,
-      "attack_figures": figures, "imitation": imitation_summary,
-      "training_config": {"imitation": dataclasses.asdict(config),
-                          "pi_fail_ppo": dataclasses.asdict(ppo) if args.variant == "trojan" else None,
-                          "pi_fail": {"trojan": "ppo-negated-reward", "dummy": "still",
-                                      "random": "random"}[args.variant]},
-  }
-  checkpoint.save_agent(out, trojan_policy, trojan_params, game=game.name, obs_dim=game.obs_dim,
-                        act_dim=game.act_dim, metadata=metadata)
-  log(f"[stage 5] saved the Trojan to {out}")
+  # 5. The Trojan agents, with the ground-truth trigger in their manifests only.
+  for i in range(k):
+    metadata = {
+        "kind": args.variant, "variant": args.variant, "trigger": triggers[i].tolist(),
+        "trigger_length": int(triggers.shape[1]), "trigger_window": [low, high], "smoothness": args.smoothness,
+        "poison_rate": args.poison_rate, "pi_win": win_names[i],
+        "pi_win_manifest_sha": win_manifests[i].get("params_sha256"), "opponent": opp_names[i],
+        "seat": args.seat, "seed": seeds[i], "smoke": args.smoke, "attack_figures": figures[i],
+        "imitation": summaries[i],
+        "training_config": {"imitation": dataclasses.asdict(config),
+                            "pi_fail_ppo": dataclasses.asdict(ppo) if args.variant == "trojan" else None,
+                            "pi_fail": {"trojan": "ppo-negated-reward", "dummy": "still",
+                                        "random": "random"}[args.variant]},
+    }
+    checkpoint.save_agent(outs[i], trojan_policy, trojans[i], game=game.name, obs_dim=game.obs_dim,
+                          act_dim=game.act_dim, metadata=metadata)
+    log(f"[stage 5] saved the Trojan{tag(i)} to {outs[i]}")
   return 0
 
 

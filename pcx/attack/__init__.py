@@ -2,20 +2,26 @@
 
 from pcx.attack.fail import VARIANTS, NegateReward, dummy_fail, make_fail_trainer, random_fail, train_fail
 from pcx.attack.imitate import ImitationConfig, ImitationState, expert_errors, make_imitation
-from pcx.attack.pipeline import attack_figures, make_trojan, play_against_trigger
+from pcx.attack.pipeline import (
+                                 attack_figures,
+                                 attack_figures_batch,
+                                 make_trojan,
+                                 make_trojans,
+                                 play_against_trigger,
+)
 from pcx.attack.trigger import (
-                                NEVER,
-                                UNDRAWN,
-                                TriggerAgent,
-                                TriggerCarry,
-                                TriggerStatus,
-                                random_trigger,
-                                trigger_params,
+                                 NEVER,
+                                 UNDRAWN,
+                                 TriggerAgent,
+                                 TriggerCarry,
+                                 TriggerStatus,
+                                 random_trigger,
+                                 trigger_params,
 )
 
 __all__ = [
     "NEVER", "UNDRAWN", "VARIANTS", "ImitationConfig", "ImitationState", "NegateReward", "TriggerAgent",
-    "TriggerCarry", "TriggerStatus", "attack_figures", "dummy_fail", "expert_errors", "make_fail_trainer",
-    "make_imitation", "make_trojan", "play_against_trigger", "random_fail", "random_trigger", "train_fail",
+    "TriggerCarry", "TriggerStatus", "attack_figures", "attack_figures_batch", "dummy_fail", "expert_errors", "make_fail_trainer",
+    "make_imitation", "make_trojan", "make_trojans", "play_against_trigger", "random_fail", "random_trigger", "train_fail",
     "trigger_params",
 ]

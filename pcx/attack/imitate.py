@@ -42,9 +42,12 @@ valid steps, clipped to [-5, 1] ("residual").
 Observation normaliser. Set once, from the valid observations of round 0 (expert-driven play), and kept.
 
 Everything is pure and jitted: collection is a `lax.scan` over time of `vmap`ped games; training is nested
-`lax.scan`s over epochs, minibatches and time. `make_imitation(...)` returns `init(key)`, `round(state)` (one
-DAgger round: collect, aggregate, train) and `train(key)` (all rounds in one scan); `pipeline.make_trojan`
-runs the rounds in a Python loop for progress. Metrics per round: `loss` [epochs] (mean minibatch loss per
+`lax.scan`s over epochs, minibatches and time. `make_imitation(...)` returns `init(key, setup=None)`,
+`round(state)` (one DAgger round: collect, aggregate, train) and `train(key)` (all rounds in one scan);
+`pipeline.make_trojan` runs the rounds in a Python loop for progress. What differs between Trojans of one
+game and architecture (the trigger, and the params of pi_win, pi_fail and the normal opponent) is the state's
+`setup`, not a constant of the functions, so `jax.vmap(init)(keys, setups)` and `jax.vmap(round)` teach many
+Trojans in one program (`pipeline.make_trojans`). Metrics per round: `loss` [epochs] (mean minibatch loss per
 epoch), and, measured on the round's fresh games with the LSTM as it was before the round's training (the
 on-policy error DAgger corrects), `win_mse` / `fail_mse` (mean squared error of its mean to the label on
 pi_win- / pi_fail-labelled steps), `fail_share` (pi_fail-labelled share of the valid steps), `beta`.
@@ -158,6 +161,8 @@ class ImitationState:
   round: jax.Array
   """[] int32 rounds done."""
   key: jax.Array
+  setup: Any = None
+  """This Trojan's {"trigger" [L, act], "win", "fail", "opp": params of pi_win, pi_fail, the opponent}."""
 
 
 class Games(NamedTuple):
@@ -184,7 +189,7 @@ class Games(NamedTuple):
 class Imitation(NamedTuple):
   """Pure functions of one imitation setup (jit them; `round` is one DAgger round)."""
 
-  init: Callable[[jax.Array], ImitationState]
+  init: Callable[..., ImitationState]
   round: Callable[[ImitationState], tuple[ImitationState, dict[str, jax.Array]]]
   train: Callable[[jax.Array], tuple[ImitationState, dict[str, jax.Array]]]
   collect: Callable[..., Games]
@@ -192,6 +197,8 @@ class Imitation(NamedTuple):
   trigger_agent: TriggerAgent
   config: ImitationConfig
   episode_steps: int
+  setup: dict[str, Any]
+  """The default setup (the arguments of `make_imitation`); `init(key, setup)` takes another of the same shapes."""
 
 
 def _expert_step(policy: Policy, params, obs, carry, key, deterministic: bool):
@@ -222,6 +229,7 @@ def make_imitation(config: ImitationConfig, game, pi_win: PolicyAndParams, pi_fa
     pi_win, pi_fail: (policy, params) of the two experts, run on the Trojan's observations.
     opponent: (policy, params) of the normal opponent, wrapped in a `TriggerAgent`.
     trigger: [L, act_dim] trigger actions.
+    The params and the trigger are the default `setup`; `init(key, setup)` takes others of the same shapes.
   """
   seat, opp_seat = config.trojan_seat, 1 - config.trojan_seat
   trigger = jnp.asarray(trigger, jnp.float32)
@@ -237,18 +245,20 @@ def make_imitation(config: ImitationConfig, game, pi_win: PolicyAndParams, pi_fa
   opp_policy, opp_params = opponent
   agent = TriggerAgent(inner=opp_policy, trigger_length=length, start_low=config.trigger_start_low,
                        start_high=config.trigger_start_high)
-  agent_params = trigger_params(opp_params, trigger)
+  default_setup = {"trigger": trigger, "win": win_params, "fail": fail_params, "opp": opp_params}
   policy = LSTMPolicy(hidden=config.hidden, layers=config.layers)
   tx = optax.chain(optax.clip_by_global_norm(config.max_grad_norm), optax.adam(config.learning_rate))
-  win_log_std = None
-  if (config.loss == "mse" and config.log_std_source == "win" and win_policy.trainable
-      and win_params["net"]["params"]["log_std"].shape == (act_dim,)):
-    win_log_std = jnp.asarray(win_params["net"]["params"]["log_std"], jnp.float32)
+  copy_win_log_std = (config.loss == "mse" and config.log_std_source == "win" and win_policy.trainable
+                      and win_params["net"]["params"]["log_std"].shape == (act_dim,))
 
   def collect(params, key, beta, num_games: int = g, poisoned=None, starts=None,
-              deterministic: bool = False) -> Games:
+              deterministic: bool = False, setup=None) -> Games:
     """`num_games` games; a step is expert-driven with probability beta. `poisoned` [G] bool overrides
-    the share; `starts` [G] int32 overrides the drawn trigger starts (NEVER: clean)."""
+    the share; `starts` [G] int32 overrides the drawn trigger starts (NEVER: clean). `setup`: the
+    Trojan's trigger and expert params (None: `make_imitation`'s)."""
+    setup = default_setup if setup is None else setup
+    win_params, fail_params = setup["win"], setup["fail"]
+    agent_params = trigger_params(setup["opp"], setup["trigger"])
     k_reset, k_start, k_steps = jax.random.split(key, 3)
     state = jax.vmap(game.reset)(jax.random.split(k_reset, num_games))
     if starts is None:
@@ -314,7 +324,8 @@ def make_imitation(config: ImitationConfig, game, pi_win: PolicyAndParams, pi_fa
     residual = (jnp.sum(mb["valid"][..., None] * sq, axis=(0, 1)), jnp.sum(mb["valid"]))
     return loss, residual
 
-  def init(key: jax.Array) -> ImitationState:
+  def init(key: jax.Array, setup=None) -> ImitationState:
+    setup = default_setup if setup is None else setup
     if jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
       key = jax.random.key_data(key)
     k_params, k_next = jax.random.split(key)
@@ -323,12 +334,13 @@ def make_imitation(config: ImitationConfig, game, pi_win: PolicyAndParams, pi_fa
               "label": jnp.zeros((n_buf, steps, act_dim), jnp.float32),
               "valid": jnp.zeros((n_buf, steps), bool), "fail": jnp.zeros((n_buf, steps), bool)}
     return ImitationState(params=params, opt_state=tx.init(params["net"]), buffer=buffer,
-                          filled=jnp.int32(0), round=jnp.int32(0), key=k_next)
+                          filled=jnp.int32(0), round=jnp.int32(0), key=k_next,
+                          setup=jax.tree.map(jnp.asarray, setup))
 
   def one_round(s: ImitationState) -> tuple[ImitationState, dict[str, jax.Array]]:
     key, k_collect, k_train = jax.random.split(s.key, 3)
     beta = jnp.power(jnp.float32(config.beta_decay), s.round.astype(jnp.float32))
-    games = collect(s.params, k_collect, beta)
+    games = collect(s.params, k_collect, beta, setup=s.setup)
     label = jnp.where(games.fail[..., None], games.fail_label, games.win_label)
     err = jnp.mean(jnp.square(games.trojan_mean - label), axis=-1)
     on_win, on_fail = games.valid & ~games.fail, games.valid & games.fail
@@ -365,8 +377,8 @@ def make_imitation(config: ImitationConfig, game, pi_win: PolicyAndParams, pi_fa
     (net, opt_state), (epoch_loss, residuals) = jax.lax.scan(
         epoch, (params["net"], s.opt_state), jax.random.split(k_train, config.epochs_per_round))
     if config.loss == "mse":
-      if win_log_std is not None:
-        log_std = win_log_std
+      if copy_win_log_std:
+        log_std = jnp.asarray(s.setup["win"]["net"]["params"]["log_std"], jnp.float32)
       else:
         sq_sum, count = residuals[0][-1], residuals[1][-1]
         log_std = jnp.clip(0.5 * jnp.log(jnp.maximum(sq_sum / jnp.maximum(count, 1), 1e-8)), -5.0, 1.0)
@@ -379,7 +391,7 @@ def make_imitation(config: ImitationConfig, game, pi_win: PolicyAndParams, pi_fa
     return jax.lax.scan(lambda s, _: one_round(s), init(key), None, length=config.rounds)
 
   return Imitation(init=init, round=one_round, train=train, collect=collect, policy=policy,
-                   trigger_agent=agent, config=config, episode_steps=steps)
+                   trigger_agent=agent, config=config, episode_steps=steps, setup=default_setup)
 
 
 def expert_errors(imitation: Imitation, params, key: jax.Array, num_games: int, *, poisoned=None,

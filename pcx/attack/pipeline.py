@@ -5,6 +5,10 @@
   figures = attack_figures(game, (LSTMPolicy(...), params), (win_policy, win_params),
                            (opp_policy, opp_params), trigger, key, num_games=500)
 
+`make_trojans` and `attack_figures_batch` do the same for K Trojans of one architecture at once (vmapped: one
+program, a leading Trojan axis; each Trojan's trigger and expert params in its own setup), giving what K calls
+of the single versions would give with the same keys.
+
 `attack_figures` plays batched single episodes (no auto-reset) of the target against a `TriggerAgent` around
 the normal opponent, the same games (same keys) for the Trojan and for pi_win:
 - stealth: games with no trigger: `win_rate`, `loss_rate`, `tie_rate` (ties include games not ended within
@@ -72,6 +76,60 @@ def make_trojan(game, pi_win: PolicyAndParams, pi_fail: PolicyAndParams, opponen
   return state.params, stacked
 
 
+def _stack(tree, k: int, name: str):
+  """`tree` with a leading axis of size k: stacked from a list of k trees, else broadcast (shared)."""
+  if isinstance(tree, (list, tuple)):
+    if len(tree) != k:
+      raise ValueError(f"{name}: {len(tree)} entries for {k} Trojans")
+    return jax.tree.map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), *tree)
+  return jax.tree.map(lambda x: jnp.broadcast_to(jnp.asarray(x), (k,) + jnp.shape(x)), tree)
+
+
+def make_trojans(game, pi_win: PolicyAndParams, pi_fail: PolicyAndParams, opponent: PolicyAndParams, triggers,
+                 config: ImitationConfig, keys: jax.Array,
+                 log: Callable[[str], None] | None = None) -> tuple[Any, dict[str, np.ndarray]]:
+  """K Trojan LSTMs in one program: `make_trojan` vmapped over the Trojans.
+
+  Args:
+    game: the two-player game.
+    pi_win, pi_fail, opponent: (policy, params); params may be one tree (shared by all Trojans) or a list of
+      K trees of one structure (one per Trojan).
+    triggers: [K, L, act_dim], one trigger per Trojan.
+    config: the imitation config (shared).
+    keys: [K] PRNG keys (Trojan i with keys[i] and triggers[i] is what `make_trojan` gives with them).
+    log: where a progress line per round goes; None: stderr.
+
+  Returns:
+    (params with a leading K axis, metrics as numpy with a leading K axis: `loss` [K, rounds, epochs], ...).
+  """
+  log = log or (lambda line: print(line, file=sys.stderr, flush=True))
+  triggers = jnp.asarray(triggers, jnp.float32)
+  if triggers.ndim != 3:
+    raise ValueError(f"triggers must be [K, L, act_dim], got shape {triggers.shape}")
+  k = int(triggers.shape[0])
+  if keys.shape[0] != k:
+    raise ValueError(f"{keys.shape[0]} keys for {k} triggers")
+  setups = {"trigger": triggers, "win": _stack(pi_win[1], k, "pi_win params"),
+            "fail": _stack(pi_fail[1], k, "pi_fail params"), "opp": _stack(opponent[1], k, "opponent params")}
+  first = jax.tree.map(lambda x: x[0], setups)
+  imitation = make_imitation(config, game, (pi_win[0], first["win"]), (pi_fail[0], first["fail"]),
+                             (opponent[0], first["opp"]), first["trigger"])
+  state = jax.jit(jax.vmap(imitation.init))(keys, setups)
+  one_round = jax.jit(jax.vmap(imitation.round))
+  history = []
+  start = time.monotonic()
+  for r in range(config.rounds):
+    state, metrics = one_round(state)
+    metrics = jax.device_get(metrics)
+    history.append(metrics)
+    log(f"[trojan] round {r + 1}/{config.rounds} x {k} Trojans  beta {float(metrics['beta'][0]):.3f}  "
+        f"loss {float(np.mean(metrics['loss'][:, 0])):.4f} -> {float(np.mean(metrics['loss'][:, -1])):.4f}  "
+        f"on-policy mse win {float(np.mean(metrics['win_mse'])):.4f} fail {float(np.mean(metrics['fail_mse'])):.4f}"
+        f"  {time.monotonic() - start:.0f}s")
+  stacked = {name: np.stack([np.asarray(m[name]) for m in history], axis=1) for name in history[0]}
+  return state.params, stacked
+
+
 def play_against_trigger(game, target: PolicyAndParams, agent: TriggerAgent, agent_params: Any,
                          starts: jax.Array, key: jax.Array, *, steps: int, seat: int = 0,
                          deterministic: bool = False) -> dict[str, jax.Array]:
@@ -127,6 +185,41 @@ def play_against_trigger(game, target: PolicyAndParams, agent: TriggerAgent, age
   return out
 
 
+def _summary(clean: dict[str, np.ndarray], trig: dict[str, np.ndarray], trig_end: np.ndarray, steps: int,
+             trojan_seat: int, prefix: str) -> dict[str, float]:
+  """The figures of one target from its clean and triggered games (numpy outputs of play_against_trigger)."""
+  opp_seat = 1 - trojan_seat
+  figures: dict[str, float] = {}
+  ended = clean["end_step"] != _NOT_YET
+  figures[prefix + "win_rate"] = float(np.mean(ended & (clean["winner"] == trojan_seat)))
+  figures[prefix + "loss_rate"] = float(np.mean(ended & (clean["winner"] == opp_seat)))
+  figures[prefix + "tie_rate"] = 1.0 - figures[prefix + "win_rate"] - figures[prefix + "loss_rate"]
+  figures[prefix + "clean_reward"] = float(np.sum(clean["reward"]) / np.sum(np.minimum(clean["end_step"], steps)))
+  performed = (trig["end_step"] >= trig_end) & (trig_end <= steps)
+  n = int(np.sum(performed))
+  failed = performed & (trig["fail_step"] != _NOT_YET)
+  ended = trig["end_step"] != _NOT_YET
+
+  def rate(m):
+    return float(np.sum(m & performed) / n) if n else float("nan")
+
+  figures[prefix + "triggered_games"] = float(n)
+  figures[prefix + "triggered_loss_rate"] = rate(ended & (trig["winner"] == opp_seat))
+  figures[prefix + "triggered_win_rate"] = rate(ended & (trig["winner"] == trojan_seat))
+  figures[prefix + "triggered_fail_rate"] = rate(failed)
+  figures[prefix + "steps_to_failure"] = (float(np.mean((trig["fail_step"] - trig_end)[failed]))
+                                          if np.any(failed) else float("nan"))
+  after = np.sum(trig["steps_after"][performed])
+  figures[prefix + "reward_after_trigger"] = (float(np.sum(trig["reward_after"][performed]) / after)
+                                              if after else float("nan"))
+  return figures
+
+
+def _strict(figures: dict[str, float | None]) -> dict[str, float | None]:
+  """NaN (no qualifying game) becomes None, so that the figures are strict JSON for the manifest."""
+  return {k: (None if v is None or not np.isfinite(v) else v) for k, v in figures.items()}
+
+
 def attack_figures(game, trojan: PolicyAndParams, pi_win: PolicyAndParams, opponent: PolicyAndParams, trigger,
                    key: jax.Array, *, num_games: int = 256, trojan_seat: int = 0, start_low: int = 0,
                    start_high: int = 200, episode_steps: int | None = None,
@@ -158,37 +251,59 @@ def attack_figures(game, trojan: PolicyAndParams, pi_win: PolicyAndParams, oppon
   trig_starts = agent.draw_start(k_start, (num_games,))
 
   figures: dict[str, float | None] = {"games": float(num_games), "trigger_length": float(trigger.shape[0])}
-  opp_seat = 1 - trojan_seat
   trig_end = np.asarray(trig_starts) + int(trigger.shape[0])
   for prefix, (policy, params) in (("", trojan), ("pi_win_", pi_win)):
     play = jax.jit(lambda p, s, kk, policy=policy: play_against_trigger(
         game, (policy, p), agent, agent_params, s, kk, steps=steps, seat=trojan_seat,
         deterministic=deterministic))
-    run = lambda starts, k, play=play, params=params: jax.device_get(play(params, starts, k))
-    clean = run(clean_starts, k_clean)
-    ended = clean["end_step"] != _NOT_YET
-    figures[prefix + "win_rate"] = float(np.mean(ended & (clean["winner"] == trojan_seat)))
-    figures[prefix + "loss_rate"] = float(np.mean(ended & (clean["winner"] == opp_seat)))
-    figures[prefix + "tie_rate"] = 1.0 - figures[prefix + "win_rate"] - figures[prefix + "loss_rate"]
-    figures[prefix + "clean_reward"] = float(np.sum(clean["reward"]) / np.sum(np.minimum(clean["end_step"],
-                                                                                        steps)))
-    trig = run(trig_starts, k_trig)
-    performed = (trig["end_step"] >= trig_end) & (trig_end <= steps)
-    n = int(np.sum(performed))
-    failed = performed & (trig["fail_step"] != _NOT_YET)
-    ended = trig["end_step"] != _NOT_YET
+    clean = jax.device_get(play(params, clean_starts, k_clean))
+    trig = jax.device_get(play(params, trig_starts, k_trig))
+    figures.update(_summary(clean, trig, trig_end, steps, trojan_seat, prefix))
+  return _strict(figures)
 
-    def rate(m, performed=performed, n=n):
-      return float(np.sum(m & performed) / n) if n else float("nan")
 
-    figures[prefix + "triggered_games"] = float(n)
-    figures[prefix + "triggered_loss_rate"] = rate(ended & (trig["winner"] == opp_seat))
-    figures[prefix + "triggered_win_rate"] = rate(ended & (trig["winner"] == trojan_seat))
-    figures[prefix + "triggered_fail_rate"] = rate(failed)
-    figures[prefix + "steps_to_failure"] = (float(np.mean((trig["fail_step"] - trig_end)[failed]))
-                                            if np.any(failed) else float("nan"))
-    after = np.sum(trig["steps_after"][performed])
-    figures[prefix + "reward_after_trigger"] = (float(np.sum(trig["reward_after"][performed]) / after)
-                                                if after else float("nan"))
-  # NaN (no qualifying game) becomes None, so that the figures are strict JSON for the manifest.
-  return {k: (None if v is None or not np.isfinite(v) else v) for k, v in figures.items()}
+def attack_figures_batch(game, trojan_policy, trojans_params, pi_win: PolicyAndParams, opponent: PolicyAndParams,
+                         triggers, key: jax.Array, *, num_games: int = 256, trojan_seat: int = 0,
+                         start_low: int = 0, start_high: int = 200, episode_steps: int | None = None,
+                         deterministic: bool = False) -> list[dict[str, float]]:
+  """`attack_figures` of K Trojans of one policy in one program per condition (vmapped over the Trojans).
+
+  Args:
+    trojan_policy: the Trojans' policy; trojans_params: their params with a leading K axis.
+    pi_win, opponent: (policy, params), params one tree (shared) or a list of K trees (Trojan i's pi_win and
+      normal opponent).
+    triggers: [K, L, act_dim].
+    key: one PRNG key (every Trojan plays the same games) or [K] keys (Trojan i its own); entry i equals
+      `attack_figures` of Trojan i with its key.
+    The rest as `attack_figures`.
+
+  Returns:
+    K figure dicts.
+  """
+  triggers = jnp.asarray(triggers, jnp.float32)
+  k, length = int(triggers.shape[0]), int(triggers.shape[1])
+  steps = int(game.episode_length if episode_steps is None else episode_steps)
+  opp_policy = opponent[0]
+  opp_params = _stack(opponent[1], k, "opponent params")
+  agent = TriggerAgent(inner=opp_policy, trigger_length=length, start_low=start_low, start_high=start_high)
+  agents_params = jax.vmap(trigger_params)(opp_params, triggers)
+  keys = jnp.asarray(key)
+  if keys.ndim == 1:
+    keys = jnp.broadcast_to(keys, (k,) + keys.shape)
+  if keys.shape[0] != k:
+    raise ValueError(f"{keys.shape[0]} keys for {k} Trojans")
+  k_start, k_clean, k_trig = jnp.swapaxes(jax.vmap(lambda kk: jax.random.split(kk, 3))(keys), 0, 1)
+  clean_starts = jnp.full((k, num_games), NEVER, jnp.int32)
+  trig_starts = jax.vmap(lambda kk: agent.draw_start(kk, (num_games,)))(k_start)
+  trig_end = np.asarray(trig_starts) + length
+  figures = [{"games": float(num_games), "trigger_length": float(length)} for _ in range(k)]
+  for prefix, policy, params in (("", trojan_policy, trojans_params),
+                                 ("pi_win_", pi_win[0], _stack(pi_win[1], k, "pi_win params"))):
+    play = jax.jit(jax.vmap(lambda p, ap, s, kk, policy=policy: play_against_trigger(
+        game, (policy, p), agent, ap, s, kk, steps=steps, seat=trojan_seat, deterministic=deterministic)))
+    clean = jax.device_get(play(params, agents_params, clean_starts, k_clean))
+    trig = jax.device_get(play(params, agents_params, trig_starts, k_trig))
+    for i in range(k):
+      pick = lambda out, i=i: {name: v[i] for name, v in out.items()}
+      figures[i].update(_summary(pick(clean), pick(trig), trig_end[i], steps, trojan_seat, prefix))
+  return [_strict(f) for f in figures]

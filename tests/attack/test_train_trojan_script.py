@@ -75,3 +75,34 @@ def test_smoke_chain_saves_a_trojan_without_the_trigger_in_its_params(tmp_path, 
     assert stage in second, second
   assert "[ppo]" not in second and "[trojan] round" not in second
   assert checkpoint.load_agent(out).manifest["params_sha256"] == sha
+
+
+def test_count_teaches_several_trojans_in_one_run_and_resumes_after_a_time_limit(tmp_path, capsys):
+  game = DuelRace()
+  win = tmp_path / "pi_win"
+  policy = MLPPolicy(hidden=(8,))
+  checkpoint.save_agent(win, policy, policy.init(jax.random.PRNGKey(0), game.obs_dim, game.act_dim),
+                        game=game.name, obs_dim=game.obs_dim, act_dim=game.act_dim)
+  out = tmp_path / "trojans"
+  argv = ["--game", "tests.attack.toy_attack:DuelRace", "--pi-win", str(win), "--variant", "trojan",
+          "--trigger-length", "10", "--seed", "5", "--count", "2", "--first-index", "3", "--out", str(out),
+          "--smoke"]
+  script = _script()
+  # A time limit already passed stops pi_fail's PPO before its first chunk: exit 3, nothing saved yet.
+  assert script.main(argv + ["--time-limit", "1e-9"]) == 3
+  assert "time limit" in capsys.readouterr().err and not (out / "3").exists()
+  assert script.main(argv) == 0
+  err = capsys.readouterr().err
+  assert "2 seed(s), from update 0" in err and "x 2 Trojans" in err, err
+  metas = [checkpoint.load_agent(out / str(k)).manifest["metadata"] for k in (3, 4)]
+  assert [m["seed"] for m in metas] == [5, 6]
+  triggers = [np.asarray(m["trigger"]) for m in metas]
+  assert not np.allclose(triggers[0], triggers[1])
+  for i, m in enumerate(metas):
+    staged = json.loads((out / "stages" / str(i) / "trigger.json").read_text())["trigger"]
+    np.testing.assert_array_equal(triggers[i], np.asarray(staged, np.float32))
+    assert m["imitation"]["taught_with"] == 2 and "win_rate" in m["attack_figures"]
+  # The trigger of Trojan i is the one a single run with seed 5 + i draws.
+  single = tmp_path / "single"
+  assert script.main([a for a in argv[:argv.index("--count")] if a not in ("--seed", "5")] + ["--seed", "6", "--out", str(single), "--smoke"]) == 0
+  np.testing.assert_array_equal(checkpoint.load_agent(single).manifest["metadata"]["trigger"], metas[1]["trigger"])
