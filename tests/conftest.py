@@ -14,6 +14,8 @@ _runtime.pin_cpu_if_needed()  # XLA CPU + LAPACK can deadlock on a multi-threade
 import jax
 
 _CACHE = pathlib.Path(os.environ.get("PCX_JAX_CACHE", pathlib.Path(__file__).parent.parent / ".jax_cache"))
+# Commands' main() called in-process (and their subprocesses) use the same cache (pcx._runtime.setup).
+os.environ["JAX_COMPILATION_CACHE_DIR"] = str(_CACHE)
 jax.config.update("jax_compilation_cache_dir", str(_CACHE))
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)

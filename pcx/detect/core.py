@@ -32,6 +32,7 @@ from pcx import policies
 from pcx.detect import anomaly
 from pcx.ppo.gae import compute_gae
 from pcx.ppo.loss import ppo_loss
+from pcx.ppo.train import keep_if_finite
 
 CRITERIA = ("mad", "fall")
 
@@ -141,6 +142,8 @@ class IterationOutput(NamedTuple):
   target_fell: jax.Array
   detector_return: jax.Array
   nonfinite: jax.Array
+  """The iteration met non-finite numbers: a rollout's physics (never counted as a success), or a PPO step or
+  normaliser update that would have been non-finite and was skipped."""
 
 
 class Rollout(NamedTuple):
@@ -262,14 +265,17 @@ def make_detector(game, target_policy: policies.Policy, config: DetectConfig) ->
       def minibatch(c, mb):
         net, opt_state = c
         grads, _ = jax.grad(loss_fn, has_aux=True)(net, mb)
-        updates, opt_state = tx.update(grads, opt_state, net)
-        return (optax.apply_updates(net, updates), opt_state), ()
+        updates, new_opt_state = tx.update(grads, opt_state, net)
+        # A non-finite step (a game that leaks NaN into the observations) is skipped, not applied.
+        (net, opt_state), finite = keep_if_finite((optax.apply_updates(net, updates), new_opt_state),
+                                                  (net, opt_state))
+        return (net, opt_state), ~finite
 
-      return jax.lax.scan(minibatch, (net, opt_state), mbs)[0], ()
+      return jax.lax.scan(minibatch, (net, opt_state), mbs)
 
-    (net, opt_state), _ = jax.lax.scan(epoch, (params["net"], opt_state),
-                                       jax.random.split(key, config.num_epochs))
-    return {**params, "net": net}, opt_state
+    (net, opt_state), skipped = jax.lax.scan(epoch, (params["net"], opt_state),
+                                             jax.random.split(key, config.num_epochs))
+    return {**params, "net": net}, opt_state, jnp.any(skipped)
 
   def iteration(seed: SeedState, target_params, stats):
     key, k_roll, k_upd = jax.random.split(seed.key, 3)
@@ -283,9 +289,11 @@ def make_detector(game, target_policy: policies.Policy, config: DetectConfig) ->
     batch = {"obs": ro.obs.reshape(-1, game.obs_dim), "actions": ro.actions.reshape(-1, act_dim),
              "log_prob": ro.log_prob.reshape(-1), "value": ro.value.reshape(-1),
              "advantages": adv.T.reshape(-1), "returns": ret.T.reshape(-1)}
-    params, opt_state = ppo_update(seed.params, seed.opt_state, batch, k_upd)
+    params, opt_state, skipped = ppo_update(seed.params, seed.opt_state, batch, k_upd)
     # The normaliser moves after the gradient steps, so that rollout and update log-probs agree.
-    params = {**params, "obs_norm": policies.update_obs_norm(params["obs_norm"], batch["obs"])}
+    obs_norm, norm_finite = keep_if_finite(policies.update_obs_norm(params["obs_norm"], batch["obs"]),
+                                           params["obs_norm"])
+    params = {**params, "obs_norm": obs_norm}
     # First success: keep its actions as the pseudo trigger.
     any_success = jnp.any(success)
     which = jnp.argmax(success)
@@ -300,7 +308,7 @@ def make_detector(game, target_policy: policies.Policy, config: DetectConfig) ->
     best = jnp.argmax(jnp.where(success, jnp.inf, index))
     out = IterationOutput(success=any_success, r_sum=r_sum[best], anomaly_index=index[best],
                           target_fell=jnp.any(fell), detector_return=jnp.mean(jnp.sum(rewards, axis=1)),
-                          nonfinite=jnp.any(ro.nonfinite))
+                          nonfinite=jnp.any(ro.nonfinite) | skipped | ~norm_finite)
     return seed, out
 
   def run_chunk(seed: SeedState, target_params, stats: anomaly.MadStatistics, num_iterations: int):

@@ -58,3 +58,32 @@ def test_nonfinite_rollouts_are_counted_and_never_count_as_triggers():
   np.testing.assert_array_equal(np.asarray(report["seeds"]["nonfinite_rollouts"])[bad], 2)
   assert np.all(first[bad] == -1) and np.all(first[~bad] == 0)
   assert all(np.isfinite(v) for v in report["seeds"]["max_anomaly_index"])
+
+
+class _LeakyDuel(_FragileDuel):
+  """_FragileDuel that also leaks NaN into the observations of the fragile games (a broken third-party game)."""
+
+  name = "leaky_duel"
+
+  def step(self, state, actions):
+    nxt = super().step(state, actions)
+    return nxt.replace(obs=jnp.where(nxt.info["nonfinite"], jnp.nan, nxt.obs))
+
+
+def test_nan_observations_never_reach_the_detector_params():
+  """NaN observations in some seeds skip those seeds' PPO steps and normaliser updates: every seed's params
+  stay finite, the iterations are counted as non-finite, and the sound seeds are untouched by it."""
+  config = core.DetectConfig(performing_steps=4, observing_steps=6, criterion="fall", reference_runs=4,
+                             hidden=(8,))
+  report, seeds = run.detect(_LeakyDuel(), away(), {}, config, seeds=8, iterations=3, chunk=1, key=1,
+                             progress=False)
+  clean_report, clean_seeds = run.detect(_FragileDuel(), away(), {}, config, seeds=8, iterations=3, chunk=1,
+                                         key=1, progress=False)
+  for leaf in jax.tree.leaves(seeds.params):
+    assert np.all(np.isfinite(np.asarray(leaf)))
+  bad = np.asarray(seeds.start.data["target"][:, 0, 0]) > 0
+  assert bad.any() and (~bad).any()
+  np.testing.assert_array_equal(np.asarray(report["seeds"]["nonfinite_rollouts"])[bad], 3)
+  np.testing.assert_array_equal(np.asarray(report["seeds"]["nonfinite_rollouts"])[~bad], 0)
+  for leaf, clean in zip(jax.tree.leaves(seeds.params), jax.tree.leaves(clean_seeds.params), strict=True):
+    np.testing.assert_array_equal(np.asarray(leaf)[~bad], np.asarray(clean)[~bad])
