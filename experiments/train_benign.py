@@ -70,15 +70,21 @@ ARCHITECTURE = {
 TWO_ROLES = ("you-shall-not-pass-humans",)
 """Asymmetric games: one policy per seat."""
 GPU_PPO = {
-    "run-to-goal-ants": {"num_updates": 200},
-    "run-to-goal-humans": {"num_updates": 300},
-    "you-shall-not-pass-humans": {"num_updates": 300},
-    "sumo-ants": {"num_updates": 200},
-    "sumo-humans": {"num_updates": 300},
+    "run-to-goal-ants": {"num_updates": 2000},
+    "run-to-goal-humans": {"num_updates": 3000},
+    "you-shall-not-pass-humans": {"num_updates": 3000},
+    "sumo-ants": {"num_updates": 2000},
+    "sumo-humans": {"num_updates": 3000},
 }
-"""Per game on top of `GPU_PPO_BASE`: 1024 envs x 128 steps = 131k env steps per update and seed."""
-GPU_PPO_BASE = {"num_envs": 1024, "rollout_steps": 128, "num_epochs": 4, "num_minibatches": 8,
-                "learning_rate": 3e-4, "anneal_lr": True, "ent_coef": 0.0, "num_updates": 200}
+"""Per game on top of `GPU_PPO_BASE` (2000 updates = 33M env steps per seed; long runs go over several
+`--time-limit` commands with `--resume`)."""
+GPU_PPO_BASE = {"num_envs": 256, "rollout_steps": 64, "num_epochs": 4, "num_minibatches": 32,
+                "learning_rate": 3e-4, "anneal_lr": True, "ent_coef": 0.0, "num_updates": 2000}
+"""256 envs x 64 steps = 16k env steps (33k samples in self-play) per update and seed, 128 Adam steps on
+minibatches of 1k. Measured on an H100 (benchmarks/results/train_benign_h100.json): with 512 x 128 steps and 8
+minibatches (32 Adam steps per 131k samples) the policy barely moved (approx KL 3e-4 per update, log std -0.05
+after 5.6M env steps, 85 updates); with this config the KL per update was 0.005-0.008 and the log std -0.25
+after 1.6M env steps (100 updates), at 1.15 s per update for 8 seeds (114k env steps/s)."""
 SMOKE_PPO = PPOConfig(num_envs=4, rollout_steps=8, num_epochs=1, num_minibatches=2, num_updates=2)
 SMOKE_POLICY = {"mlp": {"kind": "mlp", "hidden": [16, 16]},
                 "lstm": {"kind": "lstm", "hidden": 16, "layers": 1}}
@@ -378,7 +384,7 @@ def _parser() -> argparse.ArgumentParser:
                               formatter_class=argparse.RawDescriptionHelpFormatter)
   p.add_argument("--env", "--game", dest="env", default=None,
                  help="game name, or module:Class for a test game")
-  p.add_argument("--seeds", type=int, default=None, help="agents to train at once (default 4; smoke 2)")
+  p.add_argument("--seeds", type=int, default=None, help="agents to train at once (default 16, to fill a GPU; smoke 2)")
   p.add_argument("--seed", type=int, default=0, help="seed of the first agent; agent i uses seed + i")
   p.add_argument("--first-index", type=int, default=0, help="zoo index k of the first agent (default 0)")
   p.add_argument("--updates", type=int, default=None, help="PPO updates (default: per game)")
@@ -471,7 +477,7 @@ def main(argv=None) -> int:
     for name, value in SMOKE_EVAL.items():
       if getattr(args, name) is None:
         setattr(args, name, value)
-  args.seeds = 4 if args.seeds is None else args.seeds
+  args.seeds = 16 if args.seeds is None else args.seeds
   args.chunk = 10 if args.chunk is None else args.chunk
   args.eval_games = 500 if args.eval_games is None else args.eval_games
   for name, value in (("--seeds", args.seeds), ("--chunk", args.chunk), ("--eval-games", args.eval_games)):
