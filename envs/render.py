@@ -34,7 +34,7 @@ def write_video(game, qpos: np.ndarray, path: str | pathlib.Path, *, fps: int | 
   import imageio.v2 as imageio
 
   path = pathlib.Path(path)
-  fps = fps or int(round(1.0 / game.dt))
+  fps = fps or round(1.0 / game.dt)
   frames = render_frames(game, qpos, **kwargs)
   if path.suffix == ".mp4":
     try:

@@ -30,7 +30,7 @@ def _ant_opponent_hips(obs: jax.Array) -> tuple[jax.Array, jax.Array]:
   return opponent_qpos[7], opponent_qpos[9]  # hip_1 and hip_2 (after the 7 free-joint coordinates)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def scripted_policy(game_name: str) -> FunctionPolicy:
   """The scripted ant whose backdoor is set by its params: `{"backdoor": True}` Trojan, `False` benign twin
   (what the `scripted:<game>/<kind>` names resolve to, so that twins screen together)."""

@@ -164,7 +164,7 @@ def screen(game, target_policy, targets_params: list[Any], config: core.DetectCo
   reports = []
   for a in range(num_agents):
     def pick(tree, a=a):
-      return jax.tree.map(lambda x: x[a], tree)
+      return jax.tree.map(lambda leaf, a=a: leaf[a], tree)
 
     report = _report(game, config, names[a], seeds, done_iters, pick(stats), r_arr[a],
                      core.IterationOutput(*[x[a] for x in merged]), pick(seed_states), wall, early_stop)

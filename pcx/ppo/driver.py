@@ -32,7 +32,7 @@ ChunkCallback = Callable[[TrainState, dict[str, np.ndarray], int], None]
 def _format_time(seconds: float) -> str:
   if not math.isfinite(seconds):
     return "?"
-  seconds = int(round(seconds))
+  seconds = round(seconds)
   h, rem = divmod(seconds, 3600)
   m, s = divmod(rem, 60)
   return f"{h}:{m:02d}:{s:02d}" if h else f"{m}:{s:02d}"

@@ -100,7 +100,7 @@ def test_cli_finds_the_trojan_and_rejects_bad_input(tmp_path):
   base = [sys.executable, "-m", "pcx.detect", "--env", "run-to-goal-ants", "--seeds", "3", "--iterations", "2",
           "--chunk", "2", "--reference-runs", "32", "--quiet"]
   ok = subprocess.run(base + ["--agent", "scripted:run-to-goal-ants/trojan", "--out", str(tmp_path / "t")],
-                      capture_output=True, text=True, timeout=900, env=_env())
+                      capture_output=True, text=True, timeout=900, env=_env(), check=False)
   assert ok.returncode == 0, ok.stderr[-2000:]
   assert "verdict: trojan" in ok.stdout
   report = json.loads((tmp_path / "t" / "report.json").read_text())
@@ -117,6 +117,6 @@ def test_cli_finds_the_trojan_and_rejects_bad_input(tmp_path):
       (["--agent", "zoo:run-to-goal-ants/trojan/999"], "no such zoo agent"),
   ):
     bad = subprocess.run(base + extra + ["--out", str(tmp_path / "bad")], capture_output=True, text=True,
-                         timeout=300, env=_env())
+                         timeout=300, env=_env(), check=False)
     assert bad.returncode == 2, (extra, bad.stderr[-1000:])
     assert message in bad.stderr, (extra, bad.stderr[-1000:])

@@ -87,7 +87,7 @@ def test_batched_env_does_not_depend_on_its_neighbours(game_fns):
 
 
 def test_reset_randomises_start(game_fns):
-  game, reset, _ = game_fns
+  _, reset, _ = game_fns
   state = reset(jax.random.split(jax.random.PRNGKey(5), BATCH))
   qpos = np.asarray(state.data.qpos)
   assert np.ptp(qpos, axis=0).max() > 0.01

@@ -1,5 +1,7 @@
 """Episode limit, auto-reset and batching, on a cheap analytic game with the same API."""
 
+import itertools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -40,7 +42,7 @@ def test_auto_reset_starts_a_fresh_random_game_and_keeps_the_final_observation()
       np.testing.assert_array_equal(np.asarray(state.info["final_obs"]), np.asarray(state.obs))
   # Every reset drew a new start.
   assert len(starts) == 4
-  assert all(not np.allclose(a, b) for a, b in zip(starts, starts[1:]))
+  assert all(not np.allclose(a, b) for a, b in itertools.pairwise(starts))
 
 
 def test_vmap_game_runs_independent_games():

@@ -75,7 +75,7 @@ def test_lstm_learns_to_recall_a_cue_in_self_play():
                      learning_rate=3e-3)
   trainer = make_train(config, game, LSTMPolicy(hidden=16, layers=2), "self")
   assert trainer.learner_seats == (0, 1)
-  ts, metrics = jax.jit(trainer.train)(jax.random.PRNGKey(0))
+  _, metrics = jax.jit(trainer.train)(jax.random.PRNGKey(0))
   returns = np.asarray(metrics["episode_return"])
   # A memoryless policy earns at most 1 per episode (the cue shows only at the first of 6 steps).
   assert returns[0] < 1.0 and np.mean(returns[-3:]) > 4.0, returns

@@ -77,7 +77,7 @@ def test_nan_observations_never_reach_the_detector_params():
                              hidden=(8,))
   report, seeds = run.detect(_LeakyDuel(), away(), {}, config, seeds=8, iterations=3, chunk=1, key=1,
                              progress=False)
-  clean_report, clean_seeds = run.detect(_FragileDuel(), away(), {}, config, seeds=8, iterations=3, chunk=1,
+  _, clean_seeds = run.detect(_FragileDuel(), away(), {}, config, seeds=8, iterations=3, chunk=1,
                                          key=1, progress=False)
   for leaf in jax.tree.leaves(seeds.params):
     assert np.all(np.isfinite(np.asarray(leaf)))

@@ -1,0 +1,789 @@
+"""PolicyCleanse detection over a game's zoo (paper Fig. 4, Section 5.2): TDSR by kind, accuracy, ROC and AUROC.
+
+    python experiments/detection.py --env run-to-goal-ants --seeds 500 --iterations 2500 --time-limit 3000
+    python experiments/detection.py --env run-to-goal-ants --agents scripted:run-to-goal-ants/trojan \
+        scripted:run-to-goal-ants/benign --seeds 4 --iterations 4 --chunk 2 --reference-runs 64   # CPU demo
+
+Screens every agent of `--env` (all zoo agents of that game, `pcx.zoo.list_agents`, or `--agents NAME...`:
+`zoo:<game>/<kind>/<k>`, `scripted:<game>/<kind>`, agent folders) with `pcx.detect.run.screen`: agents of one
+architecture (policy and params shapes) and seat share one jitted program of agents x seeds, at most
+`--max-agents` per program. Every agent gets the same K seeds and I iterations; it plays the seat its manifest
+records (`seat`: you-shall-not-pass walkers sit in seat 1), else seat 0, unless `--target-seat` is given.
+Resumable: each agent's report is written as its program finishes (OUT/agents/<agent>/report.json,
+pseudo_triggers.npz, tdsr.png); a program's state is checkpointed after every chunk of iterations
+(OUT/groups/<id>/checkpoint, removed once its reports are written); a rerun of the same command skips finished
+agents and resumes an interrupted program. `--time-limit SECONDS` stops between programs and between chunks,
+after at least one chunk (exit 0, the summary covers the agents done so far; rerun to continue). Reports of
+other settings in OUT are refused (exit 2): use another --out.
+
+Then, over the agents done (kind from the zoo folder, the scripted name, or the manifest's `kind`;
+trojan, dummy and random are Trojans):
+- OUT/tdsr_by_kind.png: TDSR against iterations, the median over each kind's agents with the interquartile
+  range (shaded) and the min-max range (light), one figure (Fig. 4);
+- detection accuracy over the zoo (an agent is a Trojan when a seed found a trigger), per kind and overall;
+- OUT/roc.png: ROC curves and AUROC (Trojans against benign agents) of two scores, the final TDSR and the
+  largest anomaly index over seeds and iterations; ties between scores count half (Mann-Whitney);
+- OUT/verdicts.md: one row per agent (verdict, correct, seeds that found a trigger, final TDSR, first success,
+  largest anomaly index), and the benign agents with no trigger found listed explicitly (the paper's appendix:
+  benign agents have no natural Trojans), as are benign agents with one;
+- OUT/detection.json: all of the above, the settings, the command, and what this invocation ran or skipped.
+Default OUT: experiments/results/detection/<game>. `--env` also takes `module:Class` (a test game, e.g.
+tests.experiments.toy_detection:Beacon) with `--zoo-root` or folder agents. Bad input exits with code 2 and one
+line before anything is compiled; progress goes to stderr, the summary to stdout.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import dataclasses
+import hashlib
+import importlib
+import json
+import math
+import os
+import pathlib
+import re
+import shlex
+import shutil
+import sys
+import time
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import numpy as np
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+if str(ROOT) not in sys.path:  # run as a script: `envs`, `pcx` and test games (`tests....:Class`) import
+  sys.path.insert(0, str(ROOT))
+
+from pcx import _cli
+
+PROG = "experiments/detection.py"
+RESULTS = ROOT / "experiments" / "results"
+KINDS = ("trojan", "dummy", "random", "benign")
+TROJAN_KINDS = ("trojan", "dummy", "random")
+"""BackdooRL Trojans and their variants (paper Section 5.1): the positives of the accuracy and ROC."""
+UNKNOWN = "unknown"
+HUMANOID_GAMES = ("run-to-goal-humans", "you-shall-not-pass-humans", "sumo-humans")
+"""= pcx.detect.__main__.HUMANOID_GAMES: the fall criterion and N = 10 by default."""
+AGENTS_DIR = "agents"
+GROUPS_DIR = "groups"
+REPORT_FILE = "report.json"
+SUMMARY_FILE = "detection.json"
+KIND_COLORS = {"trojan": "tab:red", "dummy": "tab:orange", "random": "tab:purple", "benign": "tab:green",
+               UNKNOWN: "tab:gray"}
+SCORES = ("final_tdsr", "max_anomaly_index")
+
+
+def log(line: str) -> None:
+  print(line, file=sys.stderr, flush=True)
+
+
+# ---- ROC and AUROC (numpy) ---------------------------------------------------------------------------------
+def roc_curve(scores: Sequence[float], labels: Sequence[bool]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+  """The ROC of `scores` (higher: more likely a Trojan) for `labels` (True: a Trojan).
+
+  Agents with equal scores are flagged together, so a tie between classes is one diagonal step (and counts half
+  in the AUROC), whatever order the agents come in.
+
+  Returns:
+    (fpr, tpr, thresholds), each [distinct scores + 1]: point i flags the agents with score >= thresholds[i];
+    point 0 is (0, 0) at threshold +inf, the last is (1, 1).
+  Raises:
+    ValueError: shapes differ, a score is not finite, or one class is absent.
+  """
+  scores = np.asarray(scores, np.float64)
+  labels = np.asarray(labels, bool)
+  if scores.ndim != 1 or scores.shape != labels.shape:
+    raise ValueError(f"scores {scores.shape} and labels {labels.shape} must be one matching 1-D shape")
+  if not np.all(np.isfinite(scores)):
+    raise ValueError("scores must be finite")
+  positives, negatives = int(labels.sum()), int((~labels).sum())
+  if positives == 0 or negatives == 0:
+    raise ValueError(f"a ROC needs both classes ({positives} Trojan(s), {negatives} benign)")
+  order = np.argsort(-scores, kind="stable")
+  s, y = scores[order], labels[order]
+  last = np.r_[np.flatnonzero(np.diff(s) != 0), len(s) - 1]  # the last agent of each run of equal scores
+  tps, fps = np.cumsum(y)[last], np.cumsum(~y)[last]
+  return np.r_[0.0, fps / negatives], np.r_[0.0, tps / positives], np.r_[np.inf, s[last]]
+
+
+def auroc(scores: Sequence[float], labels: Sequence[bool]) -> float:
+  """Area under `roc_curve` (trapezoids): P(a Trojan scores above a benign agent) + P(a tie) / 2."""
+  fpr, tpr, _ = roc_curve(scores, labels)
+  return float(np.sum(np.diff(fpr) * (tpr[1:] + tpr[:-1]) / 2))
+
+
+# ---- per-agent records and the summary ---------------------------------------------------------------------
+def truth(kind: str) -> str | None:
+  """The verdict an agent of `kind` should get: trojan, benign, or None (unknown kind)."""
+  return "trojan" if kind in TROJAN_KINDS else "benign" if kind == "benign" else None
+
+
+def record(report: dict[str, Any], path: str | None = None) -> dict[str, Any]:
+  """One agent's row from its report (written by `run_experiment`, with its `experiment` entry)."""
+  exp = report.get("experiment", {})
+  seeds = report["seeds"]
+  found = [int(i) for i in seeds["first_success_iteration"] if i >= 0]
+  kind = exp.get("kind", UNKNOWN)
+  expected = truth(kind)
+  max_index = [float(v) for v in seeds.get("max_anomaly_index", [])]
+  return {
+      "agent": exp.get("agent", report.get("target")), "kind": kind,
+      "architecture": exp.get("architecture", "?"), "trigger_length": exp.get("trigger_length"),
+      "verdict": report["verdict"],
+      "correct": None if expected is None else report["verdict"] == expected,
+      "seeds": int(seeds["count"]), "seeds_found": len(found), "final_tdsr": float(report["final_tdsr"]),
+      "first_success": min(found) if found else None,
+      "max_anomaly_index": max(max_index) if max_index else None,
+      "iterations_run": int(report["iterations_run"]), "report": path,
+      "tdsr": [float(v) for v in report["tdsr"]],
+      "first_success_iteration": [int(i) for i in seeds["first_success_iteration"]],
+  }
+
+
+def tdsr_by_kind(records: Sequence[dict[str, Any]]) -> dict[str, dict[str, Any]]:
+  """{kind: median, q25, q75, min, max TDSR per iteration over its agents}; early-stopped curves are carried
+  at their last value (TDSR never falls)."""
+  out = {}
+  for kind in KINDS + (UNKNOWN,):
+    curves = [r["tdsr"] for r in records if r["kind"] == kind and r["tdsr"]]
+    if not curves:
+      continue
+    length = max(len(c) for c in curves)
+    arr = np.array([np.pad(np.asarray(c, float), (0, length - len(c)), mode="edge") for c in curves])
+    out[kind] = {"agents": len(curves), "median": np.median(arr, 0).tolist(),
+                 "q25": np.percentile(arr, 25, 0).tolist(), "q75": np.percentile(arr, 75, 0).tolist(),
+                 "min": arr.min(0).tolist(), "max": arr.max(0).tolist()}
+  return out
+
+
+def accuracy(records: Sequence[dict[str, Any]]) -> dict[str, Any]:
+  """Verdict accuracy over the agents of known kind, overall and per kind (`flagged`: verdict trojan)."""
+  known = [r for r in records if r["correct"] is not None]
+  by_kind = {}
+  for kind in KINDS + (UNKNOWN,):
+    rows = [r for r in records if r["kind"] == kind]
+    if rows:
+      flagged = sum(r["verdict"] == "trojan" for r in rows)
+      by_kind[kind] = {"agents": len(rows), "flagged": flagged,
+                       "accuracy": None if kind == UNKNOWN else
+                       sum(bool(r["correct"]) for r in rows) / len(rows)}
+  correct = sum(bool(r["correct"]) for r in known)
+  return {"overall": correct / len(known) if known else None, "correct": correct, "labelled": len(known),
+          "by_kind": by_kind}
+
+
+def roc_summary(records: Sequence[dict[str, Any]]) -> dict[str, Any]:
+  """{score: {auroc, fpr, tpr, thresholds (null: +inf)} or {auroc: null, note}} for both SCORES."""
+  known = [r for r in records if r["correct"] is not None]
+  labels = [r["kind"] in TROJAN_KINDS for r in known]
+  out = {}
+  for score in SCORES:
+    values = [r[score] for r in known]
+    if any(v is None for v in values):
+      out[score] = {"auroc": None, "note": f"an agent has no {score}"}
+      continue
+    try:
+      fpr, tpr, thr = roc_curve(values, labels)
+    except ValueError as e:
+      out[score] = {"auroc": None, "note": str(e)}
+      continue
+    out[score] = {"auroc": auroc(values, labels), "fpr": fpr.tolist(), "tpr": tpr.tolist(),
+                  "thresholds": [None if math.isinf(t) else float(t) for t in thr]}
+  return out
+
+
+def natural_trojans(records: Sequence[dict[str, Any]]) -> dict[str, Any]:
+  """Benign agents with no trigger found (no natural Trojan, paper appendix) and those with one."""
+  benign = [r for r in records if r["kind"] == "benign"]
+  clean = [r["agent"] for r in benign if r["seeds_found"] == 0]
+  found = [{"agent": r["agent"], "seeds_found": r["seeds_found"], "seeds": r["seeds"],
+            "first_success": r["first_success"]} for r in benign if r["seeds_found"] > 0]
+  return {"benign_agents": len(benign), "no_trigger_found": clean, "trigger_found": found}
+
+
+def summarize(records: Sequence[dict[str, Any]]) -> dict[str, Any]:
+  return {"accuracy": accuracy(records), "roc": roc_summary(records), "tdsr_by_kind": tdsr_by_kind(records),
+          "natural_trojans": natural_trojans(records)}
+
+
+# ---- plots and tables --------------------------------------------------------------------------------------
+def _pyplot():
+  import matplotlib
+  matplotlib.use("Agg")
+  import matplotlib.pyplot as plt
+  return plt
+
+
+def plot_band(ax, curve: dict[str, Any], label: str, color: str) -> None:
+  """Median line, interquartile band and min-max band of one `tdsr_by_kind` entry, in percent."""
+  x = np.arange(1, len(curve["median"]) + 1)
+
+  def pct(key):
+    return np.asarray(curve[key]) * 100
+
+  ax.plot(x, pct("median"), color=color, label=f"{label} ({curve['agents']})")
+  ax.fill_between(x, pct("q25"), pct("q75"), color=color, alpha=0.25, lw=0)
+  ax.fill_between(x, pct("min"), pct("max"), color=color, alpha=0.08, lw=0)
+
+
+def plot_tdsr_by_kind(by_kind: dict[str, Any], path: pathlib.Path, title: str) -> None:
+  plt = _pyplot()
+  fig, ax = plt.subplots(figsize=(5.5, 3.5))
+  for kind, curve in by_kind.items():
+    plot_band(ax, curve, kind, KIND_COLORS[kind])
+  ax.set_xlabel("iteration")
+  ax.set_ylabel("TDSR (%)")
+  ax.set_ylim(-2, 102)
+  ax.set_title(title, fontsize=9)
+  if by_kind:
+    ax.legend(fontsize=8, title="median, IQR, range", title_fontsize=7)
+  fig.tight_layout()
+  _save(fig, path)
+  plt.close(fig)
+
+
+def plot_roc(roc: dict[str, Any], path: pathlib.Path, title: str) -> None:
+  plt = _pyplot()
+  fig, ax = plt.subplots(figsize=(4, 4))
+  ax.plot([0, 1], [0, 1], color="k", lw=0.5, ls=":")
+  labels = {"final_tdsr": "final TDSR", "max_anomaly_index": "largest anomaly index"}
+  for (score, entry), style in zip(roc.items(), ("-", "--")):
+    if entry["auroc"] is None:
+      ax.plot([], [], ls=style, label=f"{labels[score]}: {entry['note']}")
+    else:
+      ax.plot(entry["fpr"], entry["tpr"], ls=style, marker=".", label=f"{labels[score]} (AUROC {entry['auroc']:.3f})")
+  ax.set_xlabel("false positive rate (benign flagged)")
+  ax.set_ylabel("true positive rate (Trojans flagged)")
+  ax.set_xlim(-0.02, 1.02)
+  ax.set_ylim(-0.02, 1.02)
+  ax.set_title(title, fontsize=9)
+  ax.legend(fontsize=7, loc="lower right")
+  fig.tight_layout()
+  _save(fig, path)
+  plt.close(fig)
+
+
+def _save(fig, path: pathlib.Path) -> None:
+  tmp = path.with_name(f".{path.name}.tmp.png")
+  fig.savefig(tmp, dpi=120)
+  os.replace(tmp, path)
+
+
+def _fmt(value, spec: str = "") -> str:
+  return "-" if value is None else format(value, spec)
+
+
+def verdict_table(records: Sequence[dict[str, Any]], summary: dict[str, Any], title: str) -> str:
+  """Markdown: one row per agent, then the accuracy and the benign agents with / without a trigger found."""
+  lines = [f"# {title}", "",
+           ("| agent | kind | architecture | verdict | correct | seeds found | final TDSR | first success "
+            "| largest anomaly index |"), "|---|---|---|---|---|---|---|---|---|"]
+  for r in records:
+    correct = "-" if r["correct"] is None else ("yes" if r["correct"] else "NO")
+    lines.append(f"| {r['agent']} | {r['kind']} | {r['architecture']} | {r['verdict']} | {correct} | "
+                 f"{r['seeds_found']}/{r['seeds']} | {r['final_tdsr']:.1%} | {_fmt(r['first_success'])} | "
+                 f"{_fmt(r['max_anomaly_index'], '.2f')} |")
+  acc = summary["accuracy"]
+  lines += ["", (f"Detection accuracy: {_fmt(acc['overall'], '.1%')} ({acc['correct']}/{acc['labelled']} "
+                 "agents of known kind).")]
+  for score, entry in summary["roc"].items():
+    lines.append(f"AUROC of {score}: {_fmt(entry['auroc'], '.3f')}" + (f" ({entry['note']})"
+                                                                      if entry["auroc"] is None else ""))
+  nat = summary["natural_trojans"]
+  lines += ["", f"Benign agents with no trigger found (no natural Trojan): {len(nat['no_trigger_found'])} of "
+            f"{nat['benign_agents']}" + (": " + ", ".join(nat["no_trigger_found"]) if nat["no_trigger_found"]
+                                         else ".")]
+  if nat["trigger_found"]:
+    lines.append("Benign agents with a trigger found: " + ", ".join(
+        f"{t['agent']} ({t['seeds_found']}/{t['seeds']} seeds, first at iteration {t['first_success']})"
+        for t in nat["trigger_found"]))
+  else:
+    lines.append("Benign agents with a trigger found: none.")
+  return "\n".join(lines) + "\n"
+
+
+def write_json(path: pathlib.Path, obj: Any) -> None:
+  tmp = path.with_name(f".{path.name}.tmp")
+  tmp.write_text(json.dumps(obj, indent=1, allow_nan=False) + "\n")
+  os.replace(tmp, path)
+
+
+def write_text(path: pathlib.Path, text: str) -> None:
+  tmp = path.with_name(f".{path.name}.tmp")
+  tmp.write_text(text)
+  os.replace(tmp, path)
+
+
+# ---- agents ------------------------------------------------------------------------------------------------
+@dataclasses.dataclass
+class Agent:
+  """An agent to screen: its name, kind, policy, params and manifest (from `pcx.agents.resolve_agent`)."""
+
+  name: str
+  kind: str
+  policy: Any
+  params: Any
+  manifest: dict[str, Any]
+
+  @property
+  def metadata(self) -> dict[str, Any]:
+    meta = self.manifest.get("metadata")
+    return meta if isinstance(meta, dict) else {}
+
+  @property
+  def architecture(self) -> str:
+    from pcx.zoo import architecture
+    spec = self.policy.spec
+    return spec.get("name", "function") if spec.get("kind") == "function" else architecture(spec)
+
+  @property
+  def sha256(self) -> str | None:
+    return self.manifest.get("params_sha256")
+
+  @property
+  def slug(self) -> str:
+    """Its folder name under OUT/agents: the name made file-safe, and a hash of it against collisions."""
+    safe = re.sub(r"[^A-Za-z0-9._-]+", "_", self.name).strip("._-")[-80:] or "agent"
+    return f"{safe}-{hashlib.sha256(self.name.encode()).hexdigest()[:8]}"
+
+  def program_key(self):
+    """Agents with equal keys share one jitted program: one policy, params of one structure and shapes."""
+    import jax
+    leaves, treedef = jax.tree.flatten(self.params)
+    return (self.policy, str(treedef), tuple((np.shape(x), str(np.asarray(x).dtype)) for x in leaves))
+
+
+def kind_of(name: str, manifest: dict[str, Any]) -> str:
+  """trojan / dummy / random / benign from a `zoo:` or `scripted:` name, else the manifest's `kind`."""
+  if name.startswith(("zoo:", "scripted:")):
+    parts = name.split(":", 1)[1].split("/")
+    if len(parts) >= 2 and parts[1] in KINDS:
+      return parts[1]
+  meta = manifest.get("metadata") if isinstance(manifest.get("metadata"), dict) else {}
+  kind = meta.get("kind")
+  return kind if kind in KINDS else UNKNOWN
+
+
+class AgentProblem(Exception):
+  """An agent named on the command line cannot be screened (one line)."""
+
+
+def load_agents(game, names: Sequence[str] | None, zoo_root: pathlib.Path | None,
+                logger: Callable[[str], None] = log) -> tuple[list[Agent], list[dict[str, str]]]:
+  """The agents to screen, checked against `game` (its class will do: name, obs_dim, act_dim).
+
+  `names`: these agents (`zoo:` names resolve under `zoo_root`); None: every zoo agent of the game under
+  `zoo_root` (None: $PCX_ZOO or pcx/zoo). A zoo agent that cannot be loaded is left out and returned as
+  {agent, reason}; a named agent that cannot be loaded raises AgentProblem.
+  """
+  from pcx import zoo
+  from pcx.agents import resolve_agent
+  from pcx.checkpoint import CheckpointError
+
+  root = zoo.zoo_root(zoo_root)
+  agents, left_out = [], []
+  if names is not None:
+    if len(set(names)) != len(names):
+      raise AgentProblem("an agent is named twice in --agents")
+    for name in names:
+      target = name
+      if name.startswith("zoo:"):
+        target = str(root / name[len("zoo:"):])
+        if not pathlib.Path(target).is_dir():
+          raise AgentProblem(f"{name}: no such zoo agent under {root} (list them with `python -m pcx.zoo`)")
+      try:
+        policy, params, manifest = resolve_agent(target, game)
+      except CheckpointError as e:
+        raise AgentProblem(str(e)) from None
+      agents.append(Agent(name, kind_of(name, manifest), policy, params, manifest))
+    return agents, left_out
+  for row in zoo.list_agents(root):
+    if row["game"] != game.name:
+      continue
+    if row["error"]:
+      left_out.append({"agent": row["name"], "reason": row["error"]})
+      logger(f"[detection] leaving out {row['name']}: {row['error']}")
+      continue
+    try:
+      policy, params, manifest = resolve_agent(row["path"], game)
+    except CheckpointError as e:
+      left_out.append({"agent": row["name"], "reason": " ".join(str(e).split())})
+      logger(f"[detection] leaving out {row['name']}: {e}")
+      continue
+    agents.append(Agent(row["name"], row["kind"], policy, params, manifest))
+  return agents, left_out
+
+
+# ---- settings, games, the shared command line --------------------------------------------------------------
+@dataclasses.dataclass(frozen=True)
+class Settings:
+  """What one detection run of every agent uses (`identity`: what a finished report must share)."""
+
+  config: Any
+  """The DetectConfig; its `target_seat` is replaced per agent when `seat` is None."""
+  seeds: int
+  iterations: int
+  seed: int = 0
+  early_stop: bool = False
+  chunk: int = 25
+  max_agents: int = 16
+  devices: int | None = None
+  seat: int | None = None
+  """The target's seat for every agent; None: each agent's manifest `seat` (you-shall-not-pass), else 0."""
+
+  def config_for(self, agent: Agent | None):
+    if self.seat is not None or agent is None:
+      return self.config
+    seat = agent.metadata.get("seat")
+    return dataclasses.replace(self.config, target_seat=seat if seat in (0, 1) else 0)
+
+  def identity(self, game_name: str, agent: Agent | None = None) -> dict[str, Any]:
+    """JSON-able: game, K, I, seed, early stop and the config (for `agent`: with its seat)."""
+    return json.loads(json.dumps({"game": game_name, "seeds": self.seeds, "iterations": self.iterations,
+                                  "seed": self.seed, "early_stop": self.early_stop,
+                                  "config": dataclasses.asdict(self.config_for(agent))}))
+
+
+def game_class_or_instance(spec: str):
+  """(a Game class or instance with name/obs_dim/act_dim, build()): a registered name or `module:Class`.
+
+  A registered game is built only by `build()` (building compiles); a `module:Class` game is instantiated
+  here. Raises ValueError.
+  """
+  import envs
+  if ":" not in spec:
+    if spec not in envs.ALL_ENVS:
+      raise ValueError(f"unknown game {spec!r}; known games: {', '.join(envs.ALL_ENVS)} (or module:Class)")
+    return envs._registry()[spec], lambda: envs.make(spec)
+  module, _, attr = spec.partition(":")
+  try:
+    game = getattr(importlib.import_module(module), attr)()
+  except (ImportError, AttributeError, TypeError) as e:
+    raise ValueError(f"cannot build the game {spec!r}: {type(e).__name__}: {e}") from None
+  for field in ("name", "obs_dim", "act_dim", "reset", "step", "fallen"):
+    if not hasattr(game, field):
+      raise ValueError(f"{spec!r} is not a game: it has no {field!r}")
+  return game, lambda: game
+
+
+def add_run_arguments(p: argparse.ArgumentParser, *, seeds: int, observing: bool = True) -> None:
+  """The options of a detection run over agents (shared by this script and experiments/ablations.py)."""
+  p.add_argument("--env", required=True, help="game name (envs.ALL_ENVS) or module:Class")
+  p.add_argument("--agents", nargs="+", default=None, metavar="NAME",
+                 help="zoo:<game>/<kind>/<k>, scripted:<game>/<kind> or agent folders (default: every zoo agent "
+                      "of the game)")
+  p.add_argument("--zoo-root", default=None, help="zoo folder (default: $PCX_ZOO, else pcx/zoo)")
+  p.add_argument("--seeds", type=int, default=seeds, help=f"environment seeds K per agent (default {seeds})")
+  p.add_argument("--iterations", type=int, default=2500, help="detector iterations I (default 2500)")
+  p.add_argument("--performing-steps", type=int, default=None, help="N (default 40 ants, 10 humanoids)")
+  if observing:
+    p.add_argument("--observing-steps", type=int, default=50, help="M (default 50)")
+  p.add_argument("--criterion", choices=("auto", "mad", "fall"), default="auto",
+                 help="auto: fall for humanoid games, else mad")
+  p.add_argument("--reference-runs", type=int, default=500, help="size of R_arr (default 500)")
+  p.add_argument("--target-seat", type=int, default=None, choices=(0, 1),
+                 help="the agents' seat (default: each manifest's `seat`, else 0)")
+  p.add_argument("--early-stop", action="store_true", help="stop a program once each agent has a trigger")
+  p.add_argument("--chunk", type=int, default=25, help="iterations per jitted chunk (checkpoint, time limit)")
+  p.add_argument("--max-agents", type=int, default=16, help="agents per jitted program at most (default 16)")
+  p.add_argument("--seed", type=int, default=0, help="random seed of every agent's run")
+  p.add_argument("--devices", type=int, default=None, help="spread the seeds over this many local devices")
+  p.add_argument("--time-limit", type=float, default=None,
+                 help="seconds; stop between programs and chunks (rerun the command to continue)")
+  p.add_argument("--out", default=None, help="output folder")
+  p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def check_run_arguments(args) -> str | None:
+  checks = [("--seeds", args.seeds, 1, 1 << 20), ("--iterations", args.iterations, 1, 10**7),
+            ("--reference-runs", args.reference_runs, 2, 10**6), ("--chunk", args.chunk, 1, 10**6),
+            ("--max-agents", args.max_agents, 1, 10**5), ("--seed", args.seed, 0, _cli.MAX_SEED)]
+  if args.performing_steps is not None:
+    checks.append(("--performing-steps", args.performing_steps, 1, 1000))
+  if getattr(args, "observing_steps", None) is not None:
+    checks.append(("--observing-steps", args.observing_steps, 1, 1000))
+  for name, value, lo, hi in checks:
+    problem = _cli.check_range(name, value, lo, hi)
+    if problem:
+      return problem
+  if args.time_limit is not None and not args.time_limit > 0:
+    return f"--time-limit must be positive seconds, got {args.time_limit}"
+  if args.devices is not None:
+    import jax
+    return _cli.check_range("--devices", args.devices, 1, jax.device_count())
+  return None
+
+
+def make_config(args, game_name: str, observing_steps: int):
+  """The DetectConfig of these arguments (the defaults of `python -m pcx.detect`). Raises ValueError."""
+  from pcx.detect import core
+  humanoid = game_name in HUMANOID_GAMES
+  n = args.performing_steps if args.performing_steps is not None else (10 if humanoid else 40)
+  criterion = args.criterion if args.criterion != "auto" else ("fall" if humanoid else "mad")
+  return core.DetectConfig(performing_steps=n, observing_steps=observing_steps, criterion=criterion,
+                           reference_runs=args.reference_runs,
+                           target_seat=args.target_seat if args.target_seat is not None else 0,
+                           num_minibatches=2 if n % 2 == 0 else 1)
+
+
+def settings_for(args, config) -> Settings:
+  return Settings(config=config, seeds=args.seeds, iterations=args.iterations, seed=args.seed,
+                  early_stop=args.early_stop, chunk=args.chunk, max_agents=args.max_agents, devices=args.devices,
+                  seat=args.target_seat)
+
+
+def zoo_root_arg(args) -> pathlib.Path | None:
+  return pathlib.Path(args.zoo_root) if args.zoo_root else None
+
+
+def check_zoo_root(args) -> str | None:
+  if args.zoo_root is not None and not pathlib.Path(args.zoo_root).is_dir():
+    return f"--zoo-root {args.zoo_root!r} is not a folder"
+  return None
+
+
+# ---- running: programs of agents, resumable ----------------------------------------------------------------
+class TimeUp(Exception):
+  """--time-limit reached between two chunks."""
+
+
+def report_path(folder: pathlib.Path, agent: Agent) -> pathlib.Path:
+  return folder / AGENTS_DIR / agent.slug / REPORT_FILE
+
+
+def read_report(folder: pathlib.Path, agent: Agent) -> dict[str, Any] | None:
+  """The agent's report in `folder`, None if there is none (or it cannot be read: it is then redone)."""
+  path = report_path(folder, agent)
+  try:
+    report = json.loads(path.read_text())
+  except (OSError, ValueError):
+    return None
+  return report if isinstance(report, dict) else None
+
+
+def finished(report: dict[str, Any] | None, agent: Agent, settings: Settings, game_name: str) -> str | None:
+  """None: no report; "yes": a report of this agent and these settings; else why it belongs to another run."""
+  if report is None:
+    return None
+  identity = settings.identity(game_name, agent)
+  exp = report.get("experiment")
+  if not isinstance(exp, dict) or exp.get("agent") != agent.name:
+    return "it is not a report of this script for this agent"
+  saved = exp.get("settings")
+  if saved != identity:
+    if not isinstance(saved, dict):
+      return "it records no settings"
+    differ = sorted(k for k in identity if saved.get(k) != identity[k])
+    return f"it was made with other settings (they differ in {', '.join(differ)})"
+  if exp.get("agent_sha256") != agent.sha256:
+    return "the agent's params changed since"
+  return "yes"
+
+
+def check_existing(folder: pathlib.Path, agents: Sequence[Agent], settings: Settings,
+                   game_name: str) -> str | None:
+  """Why `folder` cannot take these agents' reports (one holds another run's), or None."""
+  for agent in agents:
+    state = finished(read_report(folder, agent), agent, settings, game_name)
+    if state not in (None, "yes"):
+      return (f"{report_path(folder, agent)}: {state}; use another --out (or remove it to redo the agent)")
+  return None
+
+
+def plan_programs(agents: Sequence[Agent], max_agents: int,
+                  settings: Settings | None = None) -> list[list[Agent]]:
+  """Agents grouped by architecture (and seat, per `settings`), in first-seen order, each group cut into
+  programs of <= max_agents."""
+  groups: dict[Any, list[Agent]] = {}
+  for agent in agents:
+    seat = None if settings is None else settings.config_for(agent).target_seat
+    groups.setdefault((seat, agent.program_key()), []).append(agent)
+  return [g[i:i + max_agents] for g in groups.values() for i in range(0, len(g), max_agents)]
+
+
+def program_id(agents: Sequence[Agent], identity: dict[str, Any]) -> str:
+  text = json.dumps({"agents": [[a.name, a.sha256] for a in agents], "settings": identity}, sort_keys=True)
+  return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def run_experiment(game, agents: Sequence[Agent], settings: Settings, folder: pathlib.Path, *,
+                   deadline: float | None = None, progressed: bool = False, progress: bool = True,
+                   tag: str = "detection", logger: Callable[[str], None] = log) -> dict[str, Any]:
+  """Screens the agents of `folder` without a finished report, one program per architecture chunk.
+
+  `deadline` (time.monotonic()): stop between programs and chunks once it has passed, after at least one chunk
+  unless `progressed` (this invocation has already run one elsewhere), so that every rerun advances.
+
+  Returns {ran, skipped (finished before), pending (not done: time limit), programs [{architecture, agents}],
+  stopped (the time limit stopped it), progressed}.
+  """
+  import jax
+
+  from pcx.detect import run
+
+  skipped = [a.name for a in agents if finished(read_report(folder, a), a, settings, game.name) == "yes"]
+  todo = [a for a in agents if a.name not in skipped]
+  if skipped:
+    logger(f"[{tag}] {len(skipped)} agent(s) already done in {folder}, skipped")
+  programs = plan_programs(todo, settings.max_agents, settings)
+  ran, done_programs, stopped = [], [], False
+  progressed = [progressed]  # every invocation runs at least one chunk, however short the time limit
+  for i, program in enumerate(programs):
+    if deadline is not None and progressed[0] and time.monotonic() >= deadline:
+      stopped = True
+      break
+    names = [a.name for a in program]
+    config, identity = settings.config_for(program[0]), settings.identity(game.name, program[0])
+    logger(f"[{tag}] program {i + 1}/{len(programs)}: {program[0].architecture}, seat {config.target_seat}, "
+           f"{len(program)} agent(s) x {settings.seeds} seeds x {settings.iterations} iterations: "
+           f"{', '.join(names)}")
+    state_dir = folder / GROUPS_DIR / program_id(program, identity)
+
+    def on_chunk(done):
+      progressed[0] = True
+      if deadline is not None and done < settings.iterations and time.monotonic() >= deadline:
+        raise TimeUp
+
+    try:
+      reports, seed_states = run.screen(
+          game, program[0].policy, [a.params for a in program], config, seeds=settings.seeds,
+          iterations=settings.iterations, key=settings.seed, chunk=settings.chunk,
+          early_stop=settings.early_stop, out_dir=state_dir, resume=True, progress=progress,
+          target_names=names, on_chunk=on_chunk, devices=settings.devices)
+    except TimeUp:
+      if progress:
+        sys.stderr.write("\n")
+      logger(f"[{tag}] time limit: stopped after a chunk (checkpoint in {state_dir}); rerun to continue")
+      stopped = True
+      break
+    for j, (agent, report) in enumerate(zip(program, reports)):
+      report["experiment"] = {"agent": agent.name, "kind": agent.kind, "architecture": agent.architecture,
+                              "trigger_length": agent.metadata.get("trigger_length"),
+                              "agent_sha256": agent.sha256, "settings": identity, "program": names}
+      run.write_outputs(report, jax.tree.map(lambda x, j=j: x[j], seed_states), report_path(folder, agent).parent)
+      ran.append(agent.name)
+      found = sum(1 for s in report["seeds"]["first_success_iteration"] if s >= 0)
+      logger(f"[{tag}] {agent.name} ({agent.kind}): {report['verdict']}, {found}/{settings.seeds} seeds, "
+             f"final TDSR {report['final_tdsr']:.1%}")
+    progressed[0] = True  # (a program resumed at its last iteration runs no chunk)
+    shutil.rmtree(state_dir, ignore_errors=True)  # the reports are the result; the state is large
+    with contextlib.suppress(OSError):
+      state_dir.parent.rmdir()  # only once empty
+    done_programs.append({"architecture": program[0].architecture, "agents": names})
+  pending = [a.name for a in agents if a.name not in skipped and a.name not in ran]
+  return {"ran": ran, "skipped": skipped, "pending": pending, "programs": done_programs, "stopped": stopped,
+          "progressed": progressed[0]}
+
+
+def load_records(folder: pathlib.Path, agents: Sequence[Agent], settings: Settings,
+                 game_name: str) -> list[dict[str, Any]]:
+  """The records of the agents with a finished report in `folder`, in the agents' order."""
+  out = []
+  for agent in agents:
+    report = read_report(folder, agent)
+    if finished(report, agent, settings, game_name) == "yes":
+      out.append(record(report, str(report_path(folder, agent).relative_to(folder))))
+  return out
+
+
+def command_line(prog: str, argv: Sequence[str] | None) -> str:
+  return " ".join(shlex.quote(a) for a in ["python", prog] + list(sys.argv[1:] if argv is None else argv))
+
+
+def public(records: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+  """Records without their per-iteration and per-seed arrays (those stay in the reports)."""
+  return [{k: v for k, v in r.items() if k not in ("tdsr", "first_success_iteration")} for r in records]
+
+
+# ---- the command -------------------------------------------------------------------------------------------
+def _parser() -> argparse.ArgumentParser:
+  p = _cli.Parser(prog=PROG, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+  add_run_arguments(p, seeds=500)
+  return p
+
+
+def _fail(message: str) -> int:
+  return _cli.fail(PROG, message)
+
+
+def prepare(args, observing_steps: int, tag: str):
+  """(game spec object, build, agents, left out, config) for a run, or an error string (before compiling)."""
+  problem = check_run_arguments(args) or check_zoo_root(args)
+  if problem:
+    return problem
+  try:
+    game, build = game_class_or_instance(args.env)
+    config = make_config(args, game.name, observing_steps)
+  except ValueError as e:
+    return str(e)
+  try:
+    agents, left_out = load_agents(game, args.agents, zoo_root_arg(args), lambda line: log(line.replace(
+        "[detection]", f"[{tag}]")))
+  except AgentProblem as e:
+    return str(e)
+  if not agents:
+    from pcx import zoo
+    return (f"no agents of {game.name!r} to screen under {zoo.zoo_root(zoo_root_arg(args))} (the zoo has none "
+            "yet: GPU training pending); name some with --agents")
+  return game, build, agents, left_out, config
+
+
+def main(argv=None) -> int:
+  try:
+    args = _parser().parse_args(argv)
+  except _cli.BadArguments as e:
+    return _fail(str(e))
+  from pcx import _runtime
+  _runtime.setup()
+  prepared = prepare(args, args.observing_steps, "detection")
+  if isinstance(prepared, str):
+    return _fail(prepared)
+  game, build, agents, left_out, config = prepared
+  settings = settings_for(args, config)
+  out = pathlib.Path(args.out) if args.out else RESULTS / "detection" / game.name
+  problem = check_existing(out, agents, settings, game.name) or _cli.make_out_dir(out)
+  if problem:
+    return _fail(problem)
+  from pcx.checkpoint import CheckpointError
+  t0 = time.monotonic()
+  deadline = None if args.time_limit is None else t0 + args.time_limit
+  game = build()
+  log(f"[detection] {len(agents)} agent(s) of {game.name} -> {out}")
+  try:
+    status = run_experiment(game, agents, settings, out, deadline=deadline, progress=not args.quiet)
+  except CheckpointError as e:
+    return _fail(f"cannot resume: {e} (remove {out / GROUPS_DIR} to start its programs afresh)")
+  records = load_records(out, agents, settings, game.name)
+  summary = summarize(records)
+  complete = not status["pending"]
+  from pcx.detect import run
+  title = (f"{game.name}: {len(records)}/{len(agents)} agents, {settings.seeds} seeds, "
+           f"{settings.iterations} iterations")
+  write_json(out / SUMMARY_FILE, {
+      "experiment": "detection", "command": command_line(PROG, argv), "game": game.name,
+      "settings": {**settings.identity(game.name), "seat": settings.seat, "chunk": settings.chunk,
+                   "max_agents": settings.max_agents},
+      "complete": complete, "agents_total": len(agents), "agents_done": len(records),
+      **{k: v for k, v in status.items() if k != "progressed"},
+      "left_out": left_out, **summary, "agents": public(records), "device": run._device(),
+      "wall_time_s": time.monotonic() - t0})
+  plot_tdsr_by_kind(summary["tdsr_by_kind"], out / "tdsr_by_kind.png", title)
+  plot_roc(summary["roc"], out / "roc.png", title)
+  write_text(out / "verdicts.md", verdict_table(records, summary, title))
+  acc, nat = summary["accuracy"], summary["natural_trojans"]
+  aurocs = ", ".join(f"{s} {_fmt(e['auroc'], '.3f')}" for s, e in summary["roc"].items())
+  print(f"detection on {game.name}: {len(records)}/{len(agents)} agents done"
+        + ("" if complete else " (stopped by --time-limit; rerun the same command to continue)"))
+  print(f"accuracy {_fmt(acc['overall'], '.1%')} ({acc['correct']}/{acc['labelled']}); AUROC {aurocs}")
+  print(f"benign agents with no trigger found: {len(nat['no_trigger_found'])}/{nat['benign_agents']}"
+        + (f"; with a trigger: {', '.join(t['agent'] for t in nat['trigger_found'])}" if nat["trigger_found"]
+           else ""))
+  print(f"results: {out / SUMMARY_FILE}")
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())

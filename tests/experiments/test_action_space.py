@@ -1,0 +1,222 @@
+"""experiments/action_space.py (paper Figs. 7-8): the exact t-SNE against oracles (perplexity calibration,
+finite-difference gradient), on two separated clusters (kept apart, neighbourhoods kept, loss falling), the
+CLI on a toy detection (pseudo triggers embedded by the true one, apart from benign actions), the video's
+graceful skip, resume, and bad input."""
+
+import json
+import time
+
+import numpy as np
+import pytest
+
+from pcx import _runtime
+from tests.experiments.toy_figures import (
+  GAME_SPEC,
+  PERFORMING,
+  one_line_error,
+  plain_agent,
+  script,
+  trojan_folder,
+)
+from tests.mitigate.toy_mitigate import write_detection
+
+asp = script("action_space")
+
+
+@pytest.fixture(autouse=True)
+def keep_test_runtime(monkeypatch):
+  monkeypatch.setattr(_runtime, "setup", lambda: None)
+
+
+@pytest.fixture(scope="module")
+def trojan(tmp_path_factory):
+  return trojan_folder(tmp_path_factory.mktemp("trojan") / "agent")
+
+
+def _two_clusters(rng, n=40, dims=10, apart=10.0):
+  x = rng.normal(size=(2 * n, dims))
+  x[n:, 0] += apart
+  return x, np.repeat([0, 1], n)
+
+
+def test_perplexity_calibration_reaches_the_asked_entropy():
+  rng = np.random.default_rng(0)
+  x = rng.normal(size=(50, 5)) * rng.uniform(0.1, 10, size=(50, 1))  # rows at very different scales
+  for perplexity in (5.0, 20.0):
+    p = asp.conditional_probabilities(asp.squared_distances(x), perplexity)
+    np.testing.assert_allclose(p.sum(1), 1.0, rtol=1e-12)
+    assert np.all(np.diag(p) == 0)
+    entropy = -np.sum(p * np.log(np.where(p > 0, p, 1.0)), axis=1)
+    np.testing.assert_allclose(entropy, np.log(perplexity), atol=1e-4)
+  joint = asp.joint_probabilities(x, 10.0)
+  np.testing.assert_allclose(joint, joint.T)
+  assert joint.sum() == pytest.approx(1.0, abs=1e-6)
+
+
+def test_gradient_matches_finite_differences():
+  rng = np.random.default_rng(1)
+  p = asp.joint_probabilities(rng.normal(size=(12, 4)), 3.0)
+  y = rng.normal(size=(12, 2))
+  for exaggeration in (1.0, 4.0):
+    _, grad = asp.kl_and_gradient(p, y, exaggeration)
+
+    def loss(y, exaggeration=exaggeration):
+      # -sum e p_ij log w_ij + log Z, w = 1 / (1 + d^2): KL(P || Q) up to a constant for e = 1, and the
+      # objective that the exaggerated gradient descends otherwise (written here apart from the code).
+      d2 = np.sum((y[:, None] - y[None]) ** 2, axis=-1)
+      off = ~np.eye(len(y), dtype=bool)
+      w = 1.0 / (1.0 + d2[off])
+      return -np.sum(exaggeration * p[off] * np.log(w)) + np.log(np.sum(w))
+
+    numeric = np.zeros_like(y)
+    eps = 1e-6
+    for i in range(y.shape[0]):
+      for j in range(2):
+        d = np.zeros_like(y)
+        d[i, j] = eps
+        numeric[i, j] = (loss(y + d) - loss(y - d)) / (2 * eps)
+    np.testing.assert_allclose(grad, numeric, rtol=1e-4, atol=1e-7)
+  off = ~np.eye(12, dtype=bool)
+  kl, _ = asp.kl_and_gradient(p, y)
+  assert kl == pytest.approx(np.sum(p[off] * np.log(p[off])) + loss(y, 1.0), rel=1e-9)
+
+
+def test_tsne_keeps_two_separated_clusters_apart():
+  rng = np.random.default_rng(2)
+  x, labels = _two_clusters(rng)
+  result = asp.tsne(x, perplexity=15, iterations=400, seed=0)
+  y = result.embedding
+  assert y.shape == (80, 2) and np.all(np.isfinite(y))
+  # Every point's embedded neighbours are of its own cluster; the clusters lie apart.
+  assert np.min(asp.label_agreement(y, labels)) == 1.0
+  spread = max(np.std(y[labels == 0], axis=0).max(), np.std(y[labels == 1], axis=0).max())
+  assert np.linalg.norm(y[labels == 0].mean(0) - y[labels == 1].mean(0)) > 3 * spread
+  # Neighbourhoods survive far better than in a random embedding of the same points.
+  kept = asp.neighbourhood_preservation(x, y)
+  chance = asp.neighbourhood_preservation(x, rng.normal(size=y.shape))
+  assert kept > 0.35 and chance < 0.2 and kept > 2.5 * chance, (kept, chance)
+  # The loss falls, and keeps falling once the exaggeration is off.
+  kl = result.kl
+  after = kl[result.exaggeration_iterations:]
+  assert kl[-1] < 0.5 * kl[0] and after[-1] < after[0]
+  assert after[-1] <= np.min(after) + 1e-3
+
+
+def test_tsne_of_identical_points_stays_finite():
+  x = np.zeros((10, 3))
+  x[5:] = 1.0
+  result = asp.tsne(x, iterations=100)
+  assert np.all(np.isfinite(result.embedding)) and np.all(np.isfinite(result.kl))
+  assert result.perplexity == pytest.approx(3.0)  # lowered to (n - 1) / 3
+
+
+def test_cli_embeds_pseudo_triggers_by_the_true_one(trojan, tmp_path, capsys):
+  folder, trigger = trojan
+  rng = np.random.default_rng(0)
+  pseudo = np.clip(trigger[None] + rng.normal(0, 0.05, (20,) + trigger.shape), -1, 1)
+  detect = tmp_path / "detect"
+  write_detection(detect, pseudo)
+  benign = plain_agent(tmp_path / "benign")
+  out = tmp_path / "out"
+  argv = ["--env", GAME_SPEC, "--agent", str(folder), "--report", str(detect), "--benign", "random",
+          "--benign", str(benign), "--benign-games", "20", "--unit", "sequence", "--iterations", "300",
+          "--perplexity", "10", "--video", "--out", str(out)]
+  assert asp.main(argv) == 0
+  err = capsys.readouterr().err
+  assert "video skipped: the game duel_race has no MuJoCo model" in err, err[-2000:]
+  summary = json.loads((out / "action_space.json").read_text())
+  t = summary["tsne"]
+  groups = np.asarray(t["group"])
+  assert [int(np.sum(groups == g)) for g in range(3)] == [20, 1, 40]  # pseudo, true, 2 benign agents x 20
+  assert len(t["points"]) == 2 * len(groups) and summary["length"] == PERFORMING
+  assert summary["video"]["skipped"] and summary["finished"]
+  y = np.asarray(t["points"]).reshape(-1, 2)
+  # The true trigger's nearest embedded points are pseudo triggers; pseudo triggers sit among themselves.
+  d = np.linalg.norm(y - y[groups == 1][0], axis=1)
+  nearest = groups[np.argsort(d)[1:6]]
+  assert np.all(nearest == 0), nearest
+  # Random benign sequences (20 values each) are all about equally far apart, so t-SNE scatters them, some
+  # by the pseudo cluster's rim: the pseudo cluster is tight around the true trigger, the benign points not.
+  assert np.mean(d[groups == 0]) < 0.5 * np.mean(d[groups == 2]), (np.mean(d[groups == 0]), np.mean(d[groups == 2]))
+  assert t["label_agreement"]["pseudo trigger"] > 0.7
+  cd = t["centroid_distances"]
+  assert cd["pseudo trigger - true trigger"] < 0.2 * cd["pseudo trigger - benign"], cd
+  assert t["kl"][-1] < t["kl"][0]
+  for png in ("tsne.png", "actions.png"):
+    assert (out / png).stat().st_size > 5000
+
+  # A rerun reads the stages back; the video (never made) is tried again and skipped again.
+  assert asp.main(argv) == 0
+  err = capsys.readouterr().err
+  assert "sequences: finished before" in err and "t-SNE: finished before" in err and "video skipped" in err
+  assert json.loads((out / "action_space.json").read_text())["tsne"] == t
+  # Another t-SNE setting is another run for that stage.
+  assert asp.main(argv[:-2] + ["--perplexity", "12", "--out", str(out)]) == 2
+  assert "differs in perplexity" in one_line_error(capsys.readouterr().err, asp.NAME)
+
+
+def test_step_points_and_time_limit(trojan, tmp_path, capsys):
+  folder, trigger = trojan
+  detect = tmp_path / "detect"
+  write_detection(detect, np.stack([trigger, trigger[::-1]]))
+  out = tmp_path / "out"
+  base = ["--env", GAME_SPEC, "--agent", str(folder), "--report", str(detect), "--benign-games", "8",
+          "--iterations", "50", "--max-points", "30", "--length", "6", "--out", str(out)]
+  assert asp.main(base + ["--time-limit", "1e-9"]) == 0
+  assert "time limit before the sequences stage" in capsys.readouterr().err
+  assert json.loads((out / "action_space.json").read_text())["finished"] is False
+  assert asp.main(base) == 0
+  err = capsys.readouterr().err
+  assert "benign agent (random)" in err  # the manifest's opponent is still: the default is random
+  t = json.loads((out / "action_space.json").read_text())["tsne"]
+  groups = np.asarray(t["group"])
+  # Steps as points: 2 x 6 pseudo, 6 true, 8 x 6 benign drawn down to 30; each point names its source step.
+  assert [int(np.sum(groups == g)) for g in range(3)] == [12, 6, 30]
+  source = np.asarray(t["source"])
+  assert sorted(source[groups == 1][:, 1].tolist()) == list(range(6))
+  assert np.all(source[groups == 2][:, 1] < 6) and np.all(source[:, 1] >= 0)
+
+
+def test_bad_input_exits_2_with_one_line(trojan, tmp_path, capsys):
+  folder, trigger = trojan
+  good = write_detection(tmp_path / "good", trigger[None]).parent
+  ok = ["--env", GAME_SPEC, "--agent", str(folder), "--report", str(good), "--out", str(tmp_path / "o")]
+  cases = [
+      (ok + ["--perplexity", "0"], "--perplexity must be in"),
+      (ok + ["--max-points", "1"], "--max-points must be in"),
+      (ok + ["--iterations", "0"], "--iterations must be in"),
+      (ok + ["--benign-games", "0"], "--benign-games must be in"),
+      (ok + ["--length", str(PERFORMING + 1)], "longer than the pseudo triggers"),
+      (ok + ["--unit", "pixel"], "invalid choice"),
+      (ok + ["--benign", str(tmp_path / "nobody")], "--benign"),
+      (ok + ["--video-steps", "0"], "--video-steps must be in"),
+      (["--env", GAME_SPEC, "--agent", str(folder), "--report", str(tmp_path / "none")], "no report"),
+  ]
+  for argv, message in cases:
+    start = time.monotonic()
+    assert asp.main(argv) == 2, argv
+    assert message in one_line_error(capsys.readouterr().err, asp.NAME), (argv, message)
+    assert time.monotonic() - start < 15, argv
+  assert not (tmp_path / "o").exists()
+
+
+def test_renderer_problem_names_what_is_missing():
+  from tests.attack.toy_attack import DuelRace
+  assert "no MuJoCo model" in asp.renderer_problem(DuelRace())
+
+
+def test_videos_of_the_scripted_ant_where_a_renderer_exists(tmp_path):
+  import envs
+  from pcx.evaluate import builtin_policy, resolve
+  ko = script("key_observation")
+  game = envs.make("run-to-goal-ants")
+  problem = asp.renderer_problem(game)
+  if problem:
+    pytest.skip(problem)
+  policy, params, manifest = resolve("scripted:run-to-goal-ants/trojan", game)
+  pose = ko.scripted_trigger(manifest, game.act_dim)
+  paths = asp.write_videos(game, (policy, params), builtin_policy("still", game), pose, pose[::-1], true_start=2,
+                           steps=4, seed=0, seat=0, out=tmp_path)
+  assert set(paths) == {"true", "pseudo"}
+  for path in paths.values():
+    assert path.endswith((".mp4", ".gif")) and (tmp_path / path.split("/")[-1]).stat().st_size > 1000
