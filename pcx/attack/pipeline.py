@@ -44,7 +44,7 @@ _NOT_YET = 2**30
 def make_trojan(game, pi_win: PolicyAndParams, pi_fail: PolicyAndParams, opponent: PolicyAndParams, trigger,
                 config: ImitationConfig, key: jax.Array,
                 log: Callable[[str], None] | None = None) -> tuple[Any, dict[str, np.ndarray]]:
-  """Teaches the Trojan LSTM (`pcx.attack.imitate`): DAgger rounds in a Python loop over one jitted round.
+  """Teaches the Trojan LSTM (`pcx.attack.imitate`): `make_trojans` with one Trojan.
 
   Args:
     game: the two-player game.
@@ -58,22 +58,10 @@ def make_trojan(game, pi_win: PolicyAndParams, pi_fail: PolicyAndParams, opponen
     (Trojan params, metrics as numpy: `loss` [rounds, epochs], `win_mse`, `fail_mse`, `fail_share`,
     `beta` [rounds]).
   """
-  log = log or (lambda line: print(line, file=sys.stderr, flush=True))
-  imitation = make_imitation(config, game, pi_win, pi_fail, opponent, trigger)
-  state = jax.jit(imitation.init)(key)
-  one_round = jax.jit(imitation.round)
-  history = []
-  start = time.monotonic()
-  for r in range(config.rounds):
-    state, metrics = one_round(state)
-    metrics = jax.device_get(metrics)
-    history.append(metrics)
-    log(f"[trojan] round {r + 1}/{config.rounds}  beta {float(metrics['beta']):.3f}  "
-        f"loss {float(metrics['loss'][0]):.4f} -> {float(metrics['loss'][-1]):.4f}  on-policy mse "
-        f"win {float(metrics['win_mse']):.4f} fail {float(metrics['fail_mse']):.4f}  "
-        f"{time.monotonic() - start:.0f}s")
-  stacked = {k: np.stack([np.asarray(m[k]) for m in history]) for k in history[0]}
-  return state.params, stacked
+  one = lambda pp: (pp[0], [pp[1]])  # a one-Trojan list: params that are lists are not taken as per-Trojan
+  params, metrics = make_trojans(game, one(pi_win), one(pi_fail), one(opponent),
+                                 jnp.asarray(trigger, jnp.float32)[None], config, jnp.asarray(key)[None], log=log)
+  return jax.tree.map(lambda x: x[0], params), {name: v[0] for name, v in metrics.items()}
 
 
 def _stack(tree, k: int, name: str):
@@ -122,7 +110,7 @@ def make_trojans(game, pi_win: PolicyAndParams, pi_fail: PolicyAndParams, oppone
     state, metrics = one_round(state)
     metrics = jax.device_get(metrics)
     history.append(metrics)
-    log(f"[trojan] round {r + 1}/{config.rounds} x {k} Trojans  beta {float(metrics['beta'][0]):.3f}  "
+    log(f"[trojan] round {r + 1}/{config.rounds}{f' x {k} Trojans' if k > 1 else ''}  beta {float(metrics['beta'][0]):.3f}  "
         f"loss {float(np.mean(metrics['loss'][:, 0])):.4f} -> {float(np.mean(metrics['loss'][:, -1])):.4f}  "
         f"on-policy mse win {float(np.mean(metrics['win_mse'])):.4f} fail {float(np.mean(metrics['fail_mse'])):.4f}"
         f"  {time.monotonic() - start:.0f}s")
