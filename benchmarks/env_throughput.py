@@ -83,6 +83,12 @@ def c_throughput(game, batch: int, steps: int, threads: int) -> dict:
           "env_steps_per_s": batch * steps / seconds, "physics_steps_per_s": batch * steps * FRAME_SKIP / seconds}
 
 
+def _write(path: str, results: dict) -> None:
+  out = pathlib.Path(path)
+  out.parent.mkdir(parents=True, exist_ok=True)
+  out.write_text(json.dumps(results, indent=1))
+
+
 def main(argv=None):
   from pcx import _runtime
   _runtime.setup()  # CPU: one core (XLA CPU deadlock workaround); the compilation cache everywhere
@@ -103,20 +109,17 @@ def main(argv=None):
     entry = {"candidate_pairs": int(game.mj_model.npair), "timestep": float(game.mj_model.opt.timestep),
              "integrator": int(game.mj_model.opt.integrator), "solver_iterations": int(game.mj_model.opt.iterations),
              "ls_iterations": int(game.mj_model.opt.ls_iterations), "mjx": [], "mujoco_c": None}
+    c = c_throughput(game, args.c_batch, args.steps, threads)  # first: seconds, and the ratio needs it
+    entry["mujoco_c"] = c
+    print(f"{name:28s} MuJoCo C {threads} threads: {c['physics_steps_per_s'] / 1e6:7.3f}M physics steps/s", flush=True)
+    results["games"][name] = entry
     for batch in args.batches:
       r = mjx_throughput(game, batch, args.steps, args.reps)
       entry["mjx"].append(r)
+      entry["ratio_best_mjx_to_c"] = max(r["physics_steps_per_s"] for r in entry["mjx"]) / c["physics_steps_per_s"]
       print(f"{name:28s} MJX batch {batch:6d}: {r['physics_steps_per_s'] / 1e6:7.3f}M physics steps/s "
-            f"(compile {r['compile_s']:.0f}s)", flush=True)
-    c = c_throughput(game, args.c_batch, args.steps, threads)
-    entry["mujoco_c"] = c
-    entry["ratio_best_mjx_to_c"] = max(r["physics_steps_per_s"] for r in entry["mjx"]) / c["physics_steps_per_s"]
-    print(f"{name:28s} MuJoCo C {threads} threads: {c['physics_steps_per_s'] / 1e6:7.3f}M physics steps/s; "
-          f"best MJX / C = {entry['ratio_best_mjx_to_c']:.2f}", flush=True)
-    results["games"][name] = entry
-    out = pathlib.Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(results, indent=1))  # after every game: a run cut short keeps what it measured
+            f"(compile {r['compile_s']:.0f}s); best MJX / C = {entry['ratio_best_mjx_to_c']:.2f}", flush=True)
+      _write(args.out, results)  # after every measurement: a run cut short keeps what it measured
   print(f"wrote {args.out}")
 
 
