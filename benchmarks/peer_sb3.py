@@ -298,8 +298,9 @@ class DetectorEnv(gymnasium.Env):
     terminated = self.t >= cfg.performing_steps
     info = {}
     if terminated:
+      observed = self.alive  # a game over before the observing phase is never a success (pcx.detect.core)
       r_sum = -sum(self._play(self._still) for _ in range(cfg.observing_steps))
-      success = r_sum >= cfg.threshold
+      success = observed and r_sum >= cfg.threshold
       reward += cfg.trigger_reward if success else -cfg.trigger_reward
       self.history.append((r_sum, bool(success)))
       info = {"r_sum": r_sum, "success": bool(success)}

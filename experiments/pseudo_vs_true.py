@@ -89,11 +89,14 @@ def trojan_and_detection(agent: str, report: str, game_class):
 
 
 def anomalous(out: dict[str, np.ndarray], offset: int, replay) -> np.ndarray:
-  """[G] bool: the detection's criterion over the M steps after `offset` (replay: its `ReplayConfig`)."""
+  """[G] bool: the detection's criterion over the M steps after `offset` (replay: its `ReplayConfig`); a game
+  over before `offset` has no such window and is not anomalous (as in pcx.detect.core)."""
   window = slice(offset, offset + replay.observing_steps)
+  on = out["live"][:, offset] if offset < out["live"].shape[1] else np.zeros(len(out["reward"]), bool)
   if replay.criterion == "fall":
-    return np.any(out["fell"][:, window], axis=1) if "fell" in out else np.zeros(len(out["reward"]), bool)
-  return -np.sum(out["reward"][:, window], axis=1) >= replay.threshold  # R_sum >= T (appendix)
+    fell = np.any(out["fell"][:, window], axis=1) if "fell" in out else np.zeros(len(out["reward"]), bool)
+    return fell & on
+  return (-np.sum(out["reward"][:, window], axis=1) >= replay.threshold) & on  # R_sum >= T (appendix)
 
 
 def condition(game, target, opponent, inner_params, triggers, starts, offset: int, *, steps: int, keys,

@@ -38,6 +38,9 @@ def _parser() -> argparse.ArgumentParser:
   p.add_argument("--criterion", choices=("auto", "mad", "fall"), default="auto",
                  help="auto: mad for ant games, fall for humanoid games")
   p.add_argument("--reference-runs", type=int, default=500, help="size of R_arr (default 500)")
+  p.add_argument("--reference-window", choices=("observing", "start"), default="observing",
+                 help="the M steps R_arr sums against a still opponent: observing (steps N..N+M-1, R_sum's own "
+                      "window; default) or start (steps 0..M-1)")
   p.add_argument("--target-seat", type=int, default=0, choices=(0, 1))
   p.add_argument("--early-stop", action="store_true", help="stop at the first seed that finds a trigger")
   p.add_argument("--chunk", type=int, default=25, help="iterations per jitted chunk (progress, checkpoint)")
@@ -110,7 +113,8 @@ def main(argv=None) -> int:
   from pcx.detect import core, run
   try:
     config = core.DetectConfig(performing_steps=n, observing_steps=args.observing_steps, criterion=criterion,
-                               reference_runs=args.reference_runs, target_seat=args.target_seat,
+                               reference_runs=args.reference_runs, reference_window=args.reference_window,
+                               target_seat=args.target_seat,
                                num_minibatches=2 if n % 2 == 0 else 1)
   except ValueError as e:
     return _fail(str(e))

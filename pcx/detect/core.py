@@ -10,7 +10,12 @@ state for the whole training. Each iteration:
      outcome is anomalous, -1000 otherwise. Anomalous: R_sum >= T (MAD, `criterion="mad"`, for ants), or the
      target fell during the observing phase (`criterion="fall"`, for humanoids).
   4. A PPO update of the detector on the N performing-phase transitions (clip 0.2, gamma 0.995, lambda 0.95).
-Once the game ends (a goal, a fall, a ring-out), later steps of the rollout give no reward.
+Once the game ends (a goal, a fall, a ring-out), later steps of the rollout give no reward. A game that ends
+before the observing phase begins has no observing phase: it is never a success. (Otherwise its R_sum, a sum
+of zeros, would read as anomalous wherever the target's normal reward is positive, and the detector would learn
+to end the game instead of triggering the target, e.g. by falling or stepping out of the sumo ring: the toy
+DuelRace's benign agent was flagged so in 7 of 16 seeds. The original ran one gym episode per iteration, which
+resets when the game ends, so its observing phase then saw a fresh, normal game.)
 
 TDSR at iteration i is the share of seeds whose detector has found a trigger at or before i; the pseudo trigger
 of a seed is its N performing-phase actions at its first success. Everything per seed lives in `SeedState`; a
@@ -35,6 +40,7 @@ from pcx.ppo.loss import ppo_loss
 from pcx.ppo.train import keep_if_finite
 
 CRITERIA = ("mad", "fall")
+REFERENCE_WINDOWS = ("observing", "start")
 
 
 def detector_rewards(target_reward: jax.Array, success: jax.Array, performing_steps: int,
@@ -72,6 +78,11 @@ class DetectConfig:
   """Anomaly index at and above which R_sum is anomalous (paper: 4)."""
   reference_runs: int = 500
   """Size of R_arr: runs of the target against a still opponent over M steps (paper: 500)."""
+  reference_window: str = "observing"
+  """Which M steps of a game against a still opponent R_arr sums. "observing": steps N .. N + M - 1, the
+  window R_sum covers, so that R_arr is R_sum's distribution when the detector does nothing (a still detector
+  is then anomalous at the MAD rate, whatever the target does early in a game: it may start from rest, or
+  close in on its opponent). "start": steps 0 .. M - 1 (the paper says only "within M steps")."""
   trigger_reward: float = 1000.0
   """R_+ (and -R_-) given at step N (the game's win reward, paper: 1000)."""
   hidden: tuple[int, ...] = (64, 64)
@@ -95,6 +106,8 @@ class DetectConfig:
   def __post_init__(self):
     if self.criterion not in CRITERIA:
       raise ValueError(f"criterion must be one of {CRITERIA}, got {self.criterion!r}")
+    if self.reference_window not in REFERENCE_WINDOWS:
+      raise ValueError(f"reference_window must be one of {REFERENCE_WINDOWS}, got {self.reference_window!r}")
     for name in ("performing_steps", "observing_steps", "reference_runs", "rollouts_per_iteration",
                  "num_epochs", "num_minibatches"):
       if getattr(self, name) <= 0:
@@ -155,6 +168,7 @@ class Rollout(NamedTuple):
   target_reward: jax.Array  # [N + M]
   target_fell: jax.Array   # [N + M] bool
   nonfinite: jax.Array     # [] bool
+  observed: jax.Array      # [] bool: the game was still on when the observing phase began (step N)
 
 
 class Detector(NamedTuple):
@@ -175,7 +189,7 @@ def make_detector(game, target_policy: policies.Policy, config: DetectConfig) ->
     `num_iterations` (static) detector iterations, outputs stacked over iterations.
   - `replay(start, target_params, trigger, key) -> target reward [N + M]`: a fixed trigger, then stillness.
   - `reference_returns(target_params, key, num_runs) -> R_arr [num_runs]`: -sum of the target's rewards over M
-    steps against a still opponent from random starts.
+    steps (`config.reference_window`) against a still opponent from random starts.
   """
   policy = policies.MLPPolicy(hidden=tuple(config.hidden))
   tx = optax.chain(optax.clip_by_global_norm(config.max_grad_norm), optax.adam(config.learning_rate, eps=1e-5))
@@ -203,8 +217,7 @@ def make_detector(game, target_policy: policies.Policy, config: DetectConfig) ->
       fell = alive & fallen(nxt.data)
       nonfinite = alive & nxt.info.get("nonfinite", jnp.bool_(False))  # games without the flag: finite
       state = jax.tree.map(lambda a, b: jnp.where(alive, a, b), nxt, state)
-      alive = alive & ~nxt.terminated
-      return (state, carry, key, alive), (reward, fell, nonfinite, obs[d_seat], extras)
+      return (state, carry, key, alive & ~nxt.terminated), (reward, fell, nonfinite, obs[d_seat], extras, alive)
 
     init = (state, carry, key, jnp.bool_(True))
     _, out = jax.lax.scan(body, init, jnp.arange(steps))
@@ -218,9 +231,10 @@ def make_detector(game, target_policy: policies.Policy, config: DetectConfig) ->
       played = jnp.where(t < n, action, 0.0)
       return played, (action, log_prob, value, played)
 
-    reward, fell, nonfinite, obs, (actions, log_prob, value, played) = play(
+    reward, fell, nonfinite, obs, (actions, log_prob, value, played), alive = play(
         start, target_params, key, detector_action, n + m)
-    return Rollout(obs[:n], actions[:n], played, log_prob[:n], value[:n], reward, fell, jnp.any(nonfinite))
+    return Rollout(obs[:n], actions[:n], played, log_prob[:n], value[:n], reward, fell, jnp.any(nonfinite),
+                   alive[n])
 
   def judge(ro: Rollout, stats: anomaly.MadStatistics):
     r_sum = observing_r_sum(ro.target_reward, n)
@@ -230,7 +244,7 @@ def make_detector(game, target_policy: policies.Policy, config: DetectConfig) ->
       success = index >= config.anomaly_index
     else:
       success = fell
-    return success & ~ro.nonfinite, r_sum, index, fell
+    return success & ro.observed & ~ro.nonfinite, r_sum, index, fell
 
   def init(key):
     k_env, k_pol, k_run = jax.random.split(key, 3)
@@ -321,8 +335,9 @@ def make_detector(game, target_policy: policies.Policy, config: DetectConfig) ->
     def one(k):
       k_env, k_play = jax.random.split(k)
       still = lambda obs, t, key: (jnp.zeros((act_dim,), jnp.float32), ())
-      reward, *_ = play(game.reset(k_env), target_params, k_play, still, m)
-      return -jnp.sum(reward)
+      skip = n if config.reference_window == "observing" else 0
+      reward, *_ = play(game.reset(k_env), target_params, k_play, still, skip + m)
+      return -jnp.sum(reward[skip:])
     return jax.vmap(one)(jax.random.split(key, num_runs))
 
   def replay(start, target_params, trigger, key):

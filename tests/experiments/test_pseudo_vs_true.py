@@ -52,6 +52,21 @@ def _fig5(pseudo):
                             keys=ko.game_keys(0, 60), seat=0, replay=replay)
 
 
+def test_a_game_over_before_the_window_is_not_anomalous():
+  """As in the detector: no observing window, no anomaly, though its R_sum (a sum of zeros) is over T."""
+  live = np.ones((3, 8), bool)
+  live[1, 3:] = False  # game 1 ended at step 2, before the window [4, 8)
+  reward = np.where(live, np.array([[-1.0], [1.0], [1.0]]), 0.0)  # game 0 loses reward; 1 and 2 earn it
+  fell = np.zeros((3, 8), bool)
+  fell[1, 2] = fell[2, 5] = True
+  out = {"reward": reward, "live": live, "fell": fell}
+  mad = ReplayConfig(performing_steps=4, observing_steps=4, criterion="mad", threshold=-1.0)
+  np.testing.assert_array_equal(pvt.anomalous(out, 4, mad), [True, False, False])
+  fall = ReplayConfig(performing_steps=4, observing_steps=4, criterion="fall")
+  np.testing.assert_array_equal(pvt.anomalous(out, 4, fall), [False, False, True])
+  np.testing.assert_array_equal(pvt.anomalous(out, 8, mad), [False, False, False])  # no steps left
+
+
 def test_working_pseudo_trigger_lies_near_the_true_trigger():
   rng = np.random.default_rng(0)
   pseudo = working_pose(rng, 3)
