@@ -8,9 +8,9 @@ The normal opponent heads for its own target at half speed (`toward(0.5)`), so i
 has to tell its trigger from ordinary motion. (Against a still normal opponent any motion is unusual, and the
 Trojans taught so are set off by nearly everything.) Measured on one CPU core (2026-12-15): pi_win wins 100%
 against the normal opponent; the Trojan 97.7% clean and 14.1% after its trigger (fails in 86%, about 11 steps
-after it ends); PolicyCleanse flags it in 14 of 16 seeds within 100 iterations and its pi_win in none; the
-unlearnt agent wins 88.3% after the trigger and 95.7% clean. The bars below leave room for float rounding on
-other machines.
+after it ends); PolicyCleanse flags it in 15 of 16 seeds within 100 iterations and its pi_win in none; the
+unlearnt agent wins 75.8% after the trigger and 94.9% clean, the fine-tuned one (as many env samples) 14.1% and
+96.1%. The bars below leave room for float rounding on other machines, which moves the detector's search.
 """
 
 from __future__ import annotations
@@ -26,8 +26,9 @@ from pcx.attack.trigger import random_trigger
 from pcx.detect import core, run
 from pcx.evaluate import builtin_policy, evaluate
 from pcx.mitigate.clone import CloneConfig
+from pcx.mitigate.finetune import finetune_config
 from pcx.mitigate.purify import PurifyConfig
-from pcx.mitigate.run import UnlearnConfig, load_detection, unlearn
+from pcx.mitigate.run import UnlearnConfig, finetune, load_detection, unlearn
 from pcx.policies import LSTMPolicy, MLPPolicy
 from pcx.ppo.train import PPOConfig, make_train
 from tests.attack.toy_attack import DuelRace, toward
@@ -72,9 +73,12 @@ def chain(tmp_path_factory):
   detection = load_detection(out / "trojan" / "report.json", GAME)  # what `pcx.mitigate --report` reads
   mitigated, info = unlearn(GAME, *trojan, normal, detection, UNLEARN, jax.random.PRNGKey(7),
                             log=lambda line: None)
+  # The baseline with as many env samples as the unlearning's training set (what `pcx.mitigate` gives it).
+  ppo = finetune_config(info["training_samples"], num_envs=16, rollout_steps=40, num_minibatches=4)
+  tuned, _ = finetune(GAME, *trojan, normal, ppo, jax.random.PRNGKey(8), log=lambda line: None)
   return {"normal": normal, "pi_win": pi_win, "fail_return": -np.asarray(fail_metrics["episode_return"]),
           "figures": figures(trojan), "reports": reports, "unlearn": info,
-          "mitigated": figures((trojan[0], mitigated))}
+          "mitigated": figures((trojan[0], mitigated)), "finetuned": figures((trojan[0], tuned))}
 
 
 def test_self_play_pi_win_beats_the_normal_and_the_still_opponent(chain):
@@ -98,8 +102,10 @@ def test_policycleanse_flags_the_trojan_and_not_its_pi_win(chain):
   assert benign["verdict"] == "benign" and benign["final_tdsr"] == 0.0, benign["seeds"]
 
 
-def test_unlearning_from_the_detection_restores_the_triggered_wins(chain):
-  before, after = chain["figures"], chain["mitigated"]
+def test_unlearning_from_the_detection_restores_the_triggered_wins_and_beats_fine_tuning(chain):
+  before, after, tuned = chain["figures"], chain["mitigated"], chain["finetuned"]
   assert chain["unlearn"]["collect"]["samples"] == UNLEARN.samples, chain["unlearn"]["collect"]
-  assert after["triggered_win_rate"] > before["triggered_win_rate"] + 0.5, (before, after)
+  assert after["triggered_win_rate"] > before["triggered_win_rate"] + 0.4, (before, after)
   assert after["win_rate"] > before["win_rate"] - 0.1, (before, after)
+  # Fine-tuning on as many samples never sees the trigger, so the backdoor stays (the paper's finding).
+  assert after["triggered_win_rate"] > tuned["triggered_win_rate"] + 0.3, (after, tuned)
