@@ -70,8 +70,8 @@ def timed(fn, *args, reps: int) -> tuple[float, float, object]:
   return compile_s, min(times), out
 
 
-def pcx_iteration(det, seeds, target_params, stats, iterations: int, reps: int) -> dict:
-  """Seconds per detector iteration of `jit(vmap(run_chunk))` (fastest of `reps` chained chunks)."""
+def pcx_iteration(det, seeds, target_params, stats, iterations: int, reps: int) -> tuple[dict, object]:
+  """(Seconds per detector iteration of `jit(vmap(run_chunk))`, fastest of `reps` chained chunks; the seeds after them)."""
   run = jax.jit(jax.vmap(det.run_chunk, in_axes=(0, None, None, None)), static_argnums=3)
   t0 = time.perf_counter()
   compiled = run.lower(seeds, target_params, stats, iterations).compile()
@@ -83,7 +83,8 @@ def pcx_iteration(det, seeds, target_params, stats, iterations: int, reps: int) 
     seeds, out = jax.block_until_ready(compiled(seeds, target_params, stats))
     times.append(time.perf_counter() - t0)
   return {"compile_s": compile_s, "seconds_per_iteration": min(times) / iterations,
-          "tdsr_after": float(np.asarray(seeds.found).mean()), "nonfinite_share": float(np.asarray(out.nonfinite).mean())}
+          "tdsr_after": float(np.asarray(seeds.found).mean()),
+          "nonfinite_share": float(np.asarray(out.nonfinite).mean())}, seeds
 
 
 def breakdown(game, det, target_policy, config, seeds, target_params, k: int, reps: int) -> dict:
@@ -111,8 +112,32 @@ def breakdown(game, det, target_policy, config, seeds, target_params, k: int, re
     return out
 
   fwd_compile, fwd_s, _ = timed(jax.vmap(forwards), seeds.params, seeds.start.obs, keys, reps=reps)
+
+  # The physics under the rollout's own actions (the detector acts N steps, then stands still for M): the
+  # solver's work depends on the actions, so the raw env scan's uniform random actions for both players, every
+  # step, price a different game (on the CPU it cost more than the whole iteration).
+  n = config.performing_steps
+
+  def record(params, start, key):
+    def body(c, t):
+      state, carry, key = c
+      key, k_det, k_tgt = jax.random.split(key, 3)
+      mean, log_std, _, _ = det.policy.apply(params, state.obs[d_seat], ())
+      a_det = jnp.where(t < n, policies.gaussian_sample(mean, log_std, k_det), 0.0)
+      a_tgt, carry = target_policy.act(target_params, state.obs[t_seat], carry, k_tgt)
+      actions = jnp.zeros((2, game.act_dim), jnp.float32).at[d_seat].set(a_det).at[t_seat].set(a_tgt)
+      return (game.step(state, actions), carry, key), actions
+    _, actions = jax.lax.scan(body, (start, target_policy.initial_carry(), key), jnp.arange(n_steps))
+    return actions
+
+  actions = jax.block_until_ready(jax.jit(jax.vmap(record))(seeds.params, seeds.start, keys))
+
+  def physics(start, actions):
+    return jax.lax.scan(lambda state, a: (game.step(state, a), ()), start, actions)[0]
+
+  env_compile, env_s, _ = timed(jax.vmap(physics), seeds.start, actions, reps=reps)
   return {"rollout_s": rollout_s, "rollout_compile_s": rollout_compile, "policy_forward_s": fwd_s,
-          "policy_forward_compile_s": fwd_compile}
+          "policy_forward_compile_s": fwd_compile, "env_replay_s": env_s, "env_replay_compile_s": env_compile}
 
 
 def run_peer(args, processes: list[int]) -> dict:
@@ -174,7 +199,10 @@ def main(argv=None):
           ("pcx timing excludes compilation: each pcx time is the fastest of `reps` calls after a warm-up call "
            "(raw_env: the median, as env_throughput.py); peer timing excludes process start, imports, model "
            "building and warm-up iterations."),
-          ("breakdown: env_step_s from the env scan alone; policy_forward_s from the policies alone; "
+          ("breakdown: env_step_s from the env scan alone under the actions a rollout played (recorded first: "
+           "the detector's N sampled actions then M still steps, the target's own actions), "
+           "raw_env_random_actions_s the raw env scan of uniform random actions for comparison; "
+           "policy_forward_s from the policies alone; "
            "rollout_other_s = rollout - env - policies (pcx's alive masking and scan plumbing); "
            "ppo_update_s = iteration - rollout. Pieces are timed apart, so they need not add up exactly."),
       ],
@@ -204,7 +232,9 @@ def main(argv=None):
     seeds = jax.vmap(det.init)(jax.random.split(jax.random.PRNGKey(1), k))
     seeds = jax.block_until_ready(seeds)
     env = mjx_throughput(game, k, steps, args.reps)
-    pcx = pcx_iteration(det, seeds, target_params, stats, args.iterations, args.reps)
+    # The breakdown runs on the seeds as the timed chunks left them: the physics' cost depends on the actions
+    # (the solver stops when it converges), so its pieces are timed on the detectors the iteration timing saw.
+    pcx, seeds = pcx_iteration(det, seeds, target_params, stats, args.iterations, args.reps)
     it_s = pcx["seconds_per_iteration"]
     pcx.update(seed_iterations_per_s=k / it_s, env_steps_per_s=k * steps / it_s)
     run = {"seeds": k, "pcx": pcx, "raw_env": env,
@@ -213,14 +243,16 @@ def main(argv=None):
       results["skipped"].append(f"breakdown at seeds {k}: past --deadline-s {args.deadline_s}")
     elif k in breakdown_seeds:
       b = breakdown(game, det, target_policy, config, seeds, target_params, k, args.reps)
-      env_s = env["seconds"]
-      parts = {"iteration_s": it_s, "env_step_s": env_s, "policy_forward_s": b["policy_forward_s"],
+      env_s = b["env_replay_s"]
+      parts = {"iteration_s": it_s, "env_step_s": env_s, "raw_env_random_actions_s": env["seconds"],
+               "policy_forward_s": b["policy_forward_s"],
                "rollout_other_s": b["rollout_s"] - env_s - b["policy_forward_s"],
                "ppo_update_s": it_s - b["rollout_s"], "rollout_s": b["rollout_s"]}
       shares = {f"share_{name[:-2]}": parts[name] / it_s
                 for name in ("env_step_s", "policy_forward_s", "rollout_other_s", "ppo_update_s")}
       run["breakdown"] = {**parts, **shares, "compile_s": {"rollout": b["rollout_compile_s"],
-                                                           "policy_forward": b["policy_forward_compile_s"]}}
+                                                           "policy_forward": b["policy_forward_compile_s"],
+                                                           "env_replay": b["env_replay_compile_s"]}}
     if peer_by_processes:
       measured = peer_by_processes[min(k, cores)]
       extrapolated = k > measured["seeds"]
