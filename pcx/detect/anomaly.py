@@ -1,7 +1,8 @@
 """MAD outlier detection on the target's observing-phase reward, and the TDSR (paper appendix, Eqs. 9-10).
 
 R_arr holds the negated cumulative reward of the target over M steps against a still opponent, from many random
-starts (by default over the observing phase's steps N .. N + M - 1: `DetectConfig.reference_window`). A detector rollout's R_sum is anomalous when its anomaly index against R_arr is at least 4:
+starts (by default over the observing phase's steps N .. N + M - 1: `DetectConfig.reference_window`). A detector
+rollout's R_sum is anomalous when its anomaly index against R_arr is at least 4:
 
     anomaly_index = (R_sum - median(R_arr)) / (C * median(|R_arr - median(R_arr)|)),   C = 1.4826
     T = median(R_arr) + 4 * C * MAD,   anomalous  <=>  R_sum >= T
