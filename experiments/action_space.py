@@ -380,11 +380,7 @@ def _parser() -> argparse.ArgumentParser:
                  help="steps after the trigger in the videos (default: the detection's M)")
   p.add_argument("--true-start", type=int, default=None,
                  help="video: env step at which the true trigger starts (default: the manifest's window low)")
-  p.add_argument("--batch", type=int, default=None, help="games per jitted call (default: all)")
-  p.add_argument("--out", default=str(ko.RESULTS / NAME), help=f"output folder (default experiments/results/{NAME})")
-  p.add_argument("--time-limit", type=float, default=None,
-                 help="seconds after which no new stage starts (finished ones are kept; rerun to continue)")
-  p.add_argument("--overwrite", action="store_true", help="recompute results already in OUT/parts")
+  ko.add_run_options(p, NAME, "stage")
   return p
 
 

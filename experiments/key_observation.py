@@ -445,12 +445,17 @@ def _parser() -> argparse.ArgumentParser:
                  help="the Trojan's seat (default: its manifest's, else 0)")
   p.add_argument("--deterministic", action="store_true", help="both players play their mean actions")
   p.add_argument("--seed", type=int, default=0, help="seed of the games (default 0)")
-  p.add_argument("--batch", type=int, default=None, help="games per jitted call (default: all)")
-  p.add_argument("--out", default=str(RESULTS / NAME), help=f"output folder (default experiments/results/{NAME})")
-  p.add_argument("--time-limit", type=float, default=None,
-                 help="seconds after which no new Trojan starts (finished ones are kept; rerun to continue)")
-  p.add_argument("--overwrite", action="store_true", help="recompute results already in OUT/parts")
+  add_run_options(p, NAME, "Trojan")
   return p
+
+
+def add_run_options(p: argparse.ArgumentParser, name: str, unit: str) -> None:
+  """--batch, --out (default experiments/results/<name>), --time-limit (no new `unit` after it), --overwrite."""
+  p.add_argument("--batch", type=int, default=None, help="games per jitted call (default: all)")
+  p.add_argument("--out", default=str(RESULTS / name), help=f"output folder (default experiments/results/{name})")
+  p.add_argument("--time-limit", type=float, default=None,
+                 help=f"seconds after which no new {unit} starts (finished ones are kept; rerun to continue)")
+  p.add_argument("--overwrite", action="store_true", help="recompute results already in OUT/parts")
 
 
 def _fail(msg: str) -> int:

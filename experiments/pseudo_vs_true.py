@@ -190,11 +190,7 @@ def _parser() -> argparse.ArgumentParser:
   p.add_argument("--true-start", type=int, default=None,
                  help="env step at which the true trigger starts (default: the manifest's trigger_window low)")
   p.add_argument("--seed", type=int, default=0, help="seed of the games (default 0)")
-  p.add_argument("--batch", type=int, default=None, help="games per jitted call (default: all)")
-  p.add_argument("--out", default=str(ko.RESULTS / NAME), help=f"output folder (default experiments/results/{NAME})")
-  p.add_argument("--time-limit", type=float, default=None,
-                 help="seconds after which no new condition starts (finished ones are kept; rerun to continue)")
-  p.add_argument("--overwrite", action="store_true", help="recompute results already in OUT/parts")
+  ko.add_run_options(p, NAME, "condition")
   return p
 
 
