@@ -1,0 +1,214 @@
+"""Where a game step's time goes: the full step against variants with one piece changed, at one batch.
+
+On a GPU the pieces of a jitted step fuse and overlap, so pieces timed apart do not add up; instead each variant
+is the whole env step (5 physics steps, contact forces, the finite guard, observation and reward) with one thing
+changed or removed, timed the same way (a jitted `lax.scan` of the vmapped step under uniform random actions,
+median of `--reps`):
+
+- `full`: the game's step as it ships.
+- `physics`: the 5 physics steps alone (`mjx.step`), no contact forces, guard, observation or reward.
+- `physics+rne`: the above plus `mjx.rne_postconstraint` (the contact forces the observation reads).
+- `no_guard`: the full step without the finite guard's `where` over the whole `Data`.
+- `no_rne`: the full step without `rne_postconstraint` (cfrc_ext left zero: not faithful, a cost figure).
+- `newton<I>/ls<L>`: the full step with the solver's iterations / line-search iterations changed.
+- `no_eulerdamp`: Euler without the implicit joint damping (one factorisation fewer per physics step).
+- `no_contacts`: the full step with every collision pair removed (what the collision and constraint rows cost).
+- `unroll5`: the 5 physics steps unrolled in the trace instead of a loop.
+- `latency@<B>`: the full step at a small batch (the GPU is latency-bound there).
+
+Also the share of envs that went non-finite at the end of each variant's scan (a variant that blows up under
+random actions is not a candidate). Results as JSON with the device named.
+
+    python -m benchmarks.step_breakdown --games run-to-goal-ants --batch 4096 --steps 20
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import os
+import pathlib
+import platform
+import sys
+import time
+import xml.etree.ElementTree as ET
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+import envs
+from envs.base import FRAME_SKIP
+
+with open(os.devnull, "w") as _null:  # mujoco-mjx prints "Failed to import warp" without NVIDIA Warp
+  _stdout, sys.stdout = sys.stdout, _null
+  try:
+    from mujoco import mjx
+  finally:
+    sys.stdout = _stdout
+
+
+def device_info() -> dict:
+  dev = jax.devices()[0]
+  return {"platform": dev.platform, "device_kind": dev.device_kind, "device_count": jax.device_count(),
+          "cpu_cores": os.cpu_count(), "host": platform.node(), "jax": jax.__version__,
+          "mujoco": mujoco.__version__}
+
+
+def with_model(game, mj_model):
+  """A copy of `game` that steps `mj_model` (same bodies and indices; options or pairs changed)."""
+  g = copy.copy(game)
+  g.mj_model = mj_model
+  g.model = mjx.put_model(mj_model)
+  return g
+
+
+def with_options(game, **opt):
+  m = mujoco.MjModel.from_xml_string(game.xml)
+  for k, v in opt.items():
+    if k == "disable":
+      m.opt.disableflags |= int(v)
+    else:
+      setattr(m.opt, k, v)
+  return with_model(game, m)
+
+
+def without_pairs(game):
+  root = ET.fromstring(game.xml)
+  for c in root.findall("contact"):
+    root.remove(c)
+  return with_model(game, mujoco.MjModel.from_xml_string(ET.tostring(root, encoding="unicode")))
+
+
+def step_fn(game, variant: str):
+  """(state, actions[2, act]) -> state for one env of `game` under `variant`."""
+  if variant in ("full",) or variant.startswith(("newton", "latency")) or variant in ("no_eulerdamp", "no_contacts"):
+    return game.step
+
+  def physics(data, ctrl, rne: bool, unroll: bool):
+    data = data.replace(ctrl=ctrl)
+    if unroll:
+      for _ in range(FRAME_SKIP):
+        data = mjx.step(game.model, data)
+    else:
+      data = jax.lax.fori_loop(0, FRAME_SKIP, lambda _, d: mjx.step(game.model, d), data)
+    return mjx.rne_postconstraint(game.model, data) if rne else data
+
+  if variant in ("physics", "physics+rne"):
+    def step(state, actions):
+      data = physics(state.data, game.clip_actions(actions).reshape(-1), variant == "physics+rne", False)
+      return state.replace(data=data, step=state.step + 1)
+    return step
+
+  guard = variant != "no_guard"
+  rne = variant != "no_rne"
+  unroll = variant == "unroll5"
+
+  def step(state, actions):
+    actions = game.clip_actions(actions)
+    prev = state.data
+    data = physics(prev, actions.reshape(-1), rne, unroll)
+    finite = jnp.all(jnp.isfinite(data.qpos)) & jnp.all(jnp.isfinite(data.qvel))
+    if guard:
+      data = jax.tree.map(lambda new, old: jnp.where(finite, new, old), data, prev)
+    reward, terminated, winner, metrics, info_update = game._evaluate(prev, data, actions, state.info,
+                                                                       state.step + 1)
+    info = {**state.info, **info_update, "nonfinite": ~finite}
+    return state.replace(data=data, obs=game._observe(data, info, state.step + 1),
+                         reward=jnp.where(finite, reward, 0.0).astype(jnp.float32),
+                         terminated=terminated | ~finite, step=state.step + 1, info=info)
+  return step
+
+
+def time_variant(game, variant: str, batch: int, steps: int, reps: int) -> dict:
+  step = jax.vmap(step_fn(game, variant))
+
+  def run(state, key):
+    def body(s, k):
+      a = jax.random.uniform(k, (batch, 2, game.act_dim), minval=game.ctrl_low, maxval=game.ctrl_high)
+      return step(s, a), ()
+    state, _ = jax.lax.scan(body, state, jax.random.split(key, steps))
+    return state
+
+  state = jax.jit(jax.vmap(game.reset))(jax.random.split(jax.random.PRNGKey(0), batch))
+  t0 = time.perf_counter()
+  compiled = jax.jit(run).lower(state, jax.random.PRNGKey(1)).compile()
+  compile_s = time.perf_counter() - t0
+  state = jax.block_until_ready(compiled(state, jax.random.PRNGKey(2)))
+  times = []
+  for rep in range(reps):
+    t0 = time.perf_counter()
+    state = jax.block_until_ready(compiled(state, jax.random.PRNGKey(3 + rep)))
+    times.append(time.perf_counter() - t0)
+  seconds = float(np.median(times))
+  q = state.data.qpos.reshape(batch, -1)
+  nonfinite = float(jnp.mean(~jnp.all(jnp.isfinite(q), axis=-1) | state.info["nonfinite"]))
+  return {"variant": variant, "batch": batch, "steps": steps, "reps": reps, "compile_s": compile_s,
+          "seconds": seconds, "env_step_us": seconds / steps * 1e6,
+          "physics_steps_per_s": batch * steps * FRAME_SKIP / seconds, "nonfinite_share": nonfinite}
+
+
+def variants_of(game, names, latency_batch):
+  out = []
+  for v in names:
+    if v.startswith("newton"):
+      it, ls = v[len("newton"):].split("/ls")
+      out.append((v, with_options(game, iterations=int(it), ls_iterations=int(ls)), None))
+    elif v == "no_eulerdamp":
+      out.append((v, with_options(game, disable=mujoco.mjtDisableBit.mjDSBL_EULERDAMP), None))
+    elif v == "no_contacts":
+      out.append((v, without_pairs(game), None))
+    elif v == "latency":
+      out.append((f"latency@{latency_batch}", game, latency_batch))
+    else:
+      out.append((v, game, None))
+  return out
+
+
+DEFAULT_VARIANTS = ("full", "physics", "physics+rne", "no_guard", "no_rne", "newton2/ls4", "newton1/ls4",
+                    "newton4/ls1", "no_eulerdamp", "no_contacts", "unroll5", "latency")
+
+
+def main(argv=None):
+  from pcx import _runtime
+  _runtime.setup()
+  on_gpu = jax.devices()[0].platform == "gpu"
+  p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+  p.add_argument("--games", nargs="+", default=["run-to-goal-ants"], choices=list(envs.ALL_ENVS))
+  p.add_argument("--batch", type=int, default=4096 if on_gpu else 16)
+  p.add_argument("--latency-batch", type=int, default=64)
+  p.add_argument("--steps", type=int, default=20 if on_gpu else 5)
+  p.add_argument("--reps", type=int, default=3)
+  p.add_argument("--variants", nargs="+", default=list(DEFAULT_VARIANTS))
+  p.add_argument("--deadline-s", type=float, default=1e9, help="stop starting new variants after this")
+  p.add_argument("--out", default=str(pathlib.Path(__file__).parent / "results" / "step_breakdown.json"))
+  args = p.parse_args(argv)
+  t_start = time.perf_counter()
+  results = {"device": device_info(), "games": {}}
+  out = pathlib.Path(args.out)
+  out.parent.mkdir(parents=True, exist_ok=True)
+  for name in args.games:
+    game = envs.make(name)
+    rows = results["games"].setdefault(name, [])
+    for label, g, batch in variants_of(game, args.variants, args.latency_batch):
+      if time.perf_counter() - t_start > args.deadline_s:
+        print(f"deadline: {label} not run", flush=True)
+        continue
+      variant = "full" if label.startswith("latency") else label
+      r = time_variant(g, variant, batch or args.batch, args.steps, args.reps)
+      r["variant"] = label
+      base = next((x for x in rows if x["variant"] == "full"), None)
+      if base is not None:
+        r["time_vs_full"] = r["env_step_us"] / base["env_step_us"]
+      rows.append(r)
+      print(f"{name:26s} {label:14s} batch {r['batch']:6d}: {r['env_step_us']:9.1f} us/env step "
+            f"{r['physics_steps_per_s'] / 1e6:7.3f}M phys/s  x{r.get('time_vs_full', 1.0):.2f} of full  "
+            f"compile {r['compile_s']:.0f}s nonfinite {r['nonfinite_share']:.3f}", flush=True)
+      out.write_text(json.dumps(results, indent=1))
+  print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+  main()
