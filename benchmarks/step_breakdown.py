@@ -1,9 +1,9 @@
 """Where a game step's time goes: the full step against variants with one piece changed, at one batch.
 
-On a GPU the pieces of a jitted step fuse and overlap, so pieces timed apart do not add up; instead each variant
-is the whole env step (5 physics steps, contact forces, the finite guard, observation and reward) with one thing
-changed or removed, timed the same way (a jitted `lax.scan` of the vmapped step under uniform random actions,
-median of `--reps`):
+On a GPU the pieces of a jitted step fuse and overlap, so pieces timed apart do not add up; instead each
+variant is the whole env step (5 physics steps, contact forces, the finite guard, observation and reward) with
+one thing changed or removed, timed the same way (a jitted `lax.scan` of the vmapped step under uniform random
+actions, median of `--reps`):
 
 - `full`: the game's step as it ships.
 - `physics`: the 5 physics steps alone (`mjx.step`), no contact forces, guard, observation or reward.
@@ -12,7 +12,7 @@ median of `--reps`):
 - `no_rne`: the full step without `rne_postconstraint` (cfrc_ext left zero: not faithful, a cost figure).
 - `newton<I>/ls<L>`: the full step with the solver's iterations / line-search iterations changed.
 - `no_eulerdamp`: Euler without the implicit joint damping (one factorisation fewer per physics step).
-- `no_contacts`: the full step with every collision pair removed (what the collision and constraint rows cost).
+- `no_contacts`: the full step with every collision pair removed (the cost of collisions and their rows).
 - `unroll5`: the 5 physics steps unrolled in the trace instead of a loop.
 - `latency@<B>`: the full step at a small batch (the GPU is latency-bound there).
 
@@ -84,7 +84,7 @@ def without_pairs(game):
 
 def step_fn(game, variant: str):
   """(state, actions[2, act]) -> state for one env of `game` under `variant`."""
-  if variant in ("full",) or variant.startswith(("newton", "latency")) or variant in ("no_eulerdamp", "no_contacts"):
+  if variant in ("full", "no_eulerdamp", "no_contacts") or variant.startswith(("newton", "latency")):
     return game.step
 
   def physics(data, ctrl, rne: bool, unroll: bool):
@@ -113,8 +113,8 @@ def step_fn(game, variant: str):
     finite = jnp.all(jnp.isfinite(data.qpos)) & jnp.all(jnp.isfinite(data.qvel))
     if guard:
       data = jax.tree.map(lambda new, old: jnp.where(finite, new, old), data, prev)
-    reward, terminated, winner, metrics, info_update = game._evaluate(prev, data, actions, state.info,
-                                                                       state.step + 1)
+    reward, terminated, _, _, info_update = game._evaluate(prev, data, actions, state.info,
+                                                         state.step + 1)
     info = {**state.info, **info_update, "nonfinite": ~finite}
     return state.replace(data=data, obs=game._observe(data, info, state.step + 1),
                          reward=jnp.where(finite, reward, 0.0).astype(jnp.float32),

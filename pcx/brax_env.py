@@ -9,10 +9,11 @@ With it, Brax's trainers (`brax.training.agents.ppo.train` and the others) train
 - The learner's action lives in [-1, 1] (Brax's policies squash with tanh) and is mapped linearly onto the
   motors' ctrl range (the humanoids' is [-0.4, 0.4]); `unscale_action` maps back.
 - `done` is the game's own end (goal, fall, ring-out, non-finite physics); the step limit is Brax's
-  `EpisodeWrapper` (set its `episode_length` to the game's), which marks it as a truncation, so Brax bootstraps
-  there through its GAE's truncation mask (leave `bootstrap_on_timeout` off: it wants an `info["time_out"]`).
+  `EpisodeWrapper` (set its `episode_length` to the game's), which marks it as a truncation, so Brax
+  bootstraps there through its GAE's truncation mask (leave `bootstrap_on_timeout` off: it wants
+  `info["time_out"]`).
 - `wrap_for_training` is Brax's wrapper stack with one change: an ended episode restarts from a fresh random
-  start (drawn from a key each env carries), not from the cached first start as `brax.envs.training.wrap` does:
+  start (drawn from a key each env carries), not from the cached first start as `brax.envs.training.wrap`:
   the start matters in these games (and in trigger studies).
 - `pipeline_state` holds the pcx game `State`; `info["opponent_carry"]` the opponent's recurrent state.
 - brax 0.14.2 (the newest) calls `jax.device_put_replicated`, which jax 0.10 removed: importing this module

@@ -1,4 +1,4 @@
-"""pcx.brax_env: a pcx game seat as a Brax env, its fresh-start auto-reset, and Brax's PPO learning through it."""
+"""pcx.brax_env: a game seat as a Brax env, its fresh-start auto-reset, and Brax's PPO learning through it."""
 
 import jax
 import jax.numpy as jnp
@@ -21,7 +21,7 @@ def test_step_plays_the_seat_and_scales_actions():
   pos0 = state.pipeline_state.data["pos"]
   state = env.step(state, jnp.array([1.0, -1.0]))
   moved = state.pipeline_state.data["pos"] - pos0
-  # Seat 1 moved by speed * action (the toy's ctrl range is [-1, 1], so the scale is the identity); seat 0 is still.
+  # Seat 1 moved by speed * action (ctrl range [-1, 1]: the scale is the identity); seat 0 stayed still.
   np.testing.assert_allclose(moved[1], [0.1, -0.1], atol=1e-6)
   np.testing.assert_allclose(moved[0], [0.0, 0.0], atol=1e-7)
   assert state.obs.shape == (PointRace.obs_dim,)
