@@ -1,5 +1,8 @@
 """Resolve an agent name to a policy and its params: `zoo:<game>/<kind>/<k>`, `scripted:<game>/<kind>`, a folder.
 
+`zoo:` names resolve under the shipped zoo ($PCX_ZOO or pcx/zoo) first, then under the local zoo
+($PCX_LOCAL_ZOO or ~/.cache/pcx/zoo, where `python -m pcx.zoo import` writes the published agents).
+
 Agents are data (params.npz + manifest.json, read without pickle by `pcx.checkpoint`); scripted agents are
 code that ships with pcx. Nothing is ever executed from an agent file.
 """
@@ -11,7 +14,7 @@ import pathlib
 
 import numpy as np
 
-from pcx import checkpoint, scripted
+from pcx import checkpoint, scripted, zoo
 from pcx.checkpoint import AgentLoadError
 
 ZOO = pathlib.Path(__file__).parent / "zoo"
@@ -20,6 +23,21 @@ ZOO = pathlib.Path(__file__).parent / "zoo"
 
 def zoo_root() -> pathlib.Path:
   return pathlib.Path(os.environ["PCX_ZOO"]) if os.environ.get("PCX_ZOO") else ZOO
+
+
+def find_zoo_agent(name: str) -> pathlib.Path | None:
+  """The folder of `zoo:<game>/<kind>/<k>`: under the shipped zoo (or $PCX_ZOO) first, then the local zoo
+  (`pcx.zoo.local_zoo_root()`, where `python -m pcx.zoo import` puts the published agents); None if neither
+  has it."""
+  rest = name[len("zoo:"):] if name.startswith("zoo:") else name
+  parts = rest.split("/")
+  if len(parts) != 3 or any(p in ("", ".", "..") or "\x00" in p or "\\" in p for p in parts):
+    return None
+  for root in (zoo_root(), zoo.local_zoo_root()):
+    path = root.joinpath(*parts)
+    if path.is_dir():
+      return path
+  return None
 
 
 def resolve_agent(name: str, game):
@@ -45,9 +63,10 @@ def resolve_agent(name: str, game):
     params = {"backdoor": np.asarray(kind == "trojan")}
     return policy, params, {"name": name, "game": game_name, "kind": f"scripted-{kind}"}
   if name.startswith("zoo:"):
-    path = zoo_root() / name[len("zoo:"):]
-    if not path.is_dir():
-      raise AgentLoadError(f"{name}: no such zoo agent (list them with `python -m pcx.zoo`)")
+    path = find_zoo_agent(name)
+    if path is None:
+      raise AgentLoadError(f"{name}: no such zoo agent (list them with `python -m pcx.zoo`; the published "
+                           "agents come with `python -m pcx.zoo import`)")
   else:
     path = pathlib.Path(name)
   agent = checkpoint.load_agent(path, game=game.name, obs_dim=game.obs_dim, act_dim=game.act_dim)

@@ -227,7 +227,8 @@ def builtin_policy(name: str, game):
 def resolve(name: str, game):
   """(policy, params, manifest) of any agent name: still, random, or what `pcx.agents.resolve_agent` takes.
 
-  `zoo:` names are looked up under `pcx.zoo.zoo_root()` (the env var PCX_ZOO overrides the shipped zoo).
+  `zoo:` names are looked up under `pcx.zoo.zoo_root()` (the env var PCX_ZOO overrides the shipped zoo), then
+  under the local zoo (`pcx.zoo.local_zoo_root()`).
 
   Raises:
     pcx.checkpoint.AgentLoadError: unknown or unloadable agent.
@@ -238,10 +239,11 @@ def resolve(name: str, game):
   if builtin is not None:
     return builtin[0], builtin[1], {"name": name, "kind": name, "metadata": {}}
   if name.startswith("zoo:"):
-    from pcx.zoo import zoo_root
-    path = zoo_root() / name[len("zoo:"):]
-    if not path.is_dir():
-      raise AgentLoadError(f"{name}: no such zoo agent under {zoo_root()} "
+    from pcx.agents import find_zoo_agent
+    from pcx.zoo import zoo_roots
+    path = find_zoo_agent(name)  # the shipped zoo (or $PCX_ZOO), then the local zoo
+    if path is None:
+      raise AgentLoadError(f"{name}: no such zoo agent under {' or '.join(map(str, zoo_roots()))} "
                            "(list them with `python -m pcx.zoo`)")
     policy, params, manifest = resolve_agent(str(path), game)
     return policy, params, {**manifest, "name": name}

@@ -12,6 +12,11 @@ squashing (the game clips actions to its ctrlrange). For training they also give
 `carry`. Their params are `{"net": <flax params>, "obs_norm": {"mean", "var", "count"}}`: the observation
 normaliser travels with the agent, so a frozen agent is self-contained. Only `params["net"]` is trained.
 
+The published agents (`pcx.zoo import`) have kinds of their own, each the original's formula exactly:
+`GymCompeteMLPPolicy` and `GymCompeteLSTMPolicy` (gym-compete's zoo: Gaussian, trainable, gym-compete's
+normaliser) and `KerasLSTMPolicy` (the BackdooRL Trojans released with PolicyCleanse: deterministic, not
+trainable).
+
 Scripted policies (`StillPolicy`, `RandomPolicy`, `FunctionPolicy`) have the same `init`, `initial_carry` and
 `act`, so every stage plays any pair of policies the same way.
 
@@ -255,6 +260,205 @@ class LSTMPolicy(_GaussianPolicy):
     return self._net(act_dim).apply(params["net"], x, carry)
 
 
+# ---- the published agents' architectures (imported by `pcx.zoo import`) ------------------------------------
+GYM_COMPETE_VAR_FLOOR = 1e-2
+"""gym-compete's observation filter: std = sqrt(max(sumsq / count - mean^2, 1e-2))."""
+
+
+def normalize_obs_gym_compete(norm: dict[str, jax.Array], obs: jax.Array) -> jax.Array:
+  """gym-compete's normaliser: clip((obs - mean) / sqrt(max(var, 1e-2)), -5, 5), var = sumsq/count - mean^2.
+
+  `norm["var"]` holds the original's float32 `sumsq / count - mean^2` (it may be a little below zero); the
+  floor is applied here, as the original does, so the imported agents see exactly the original's inputs.
+  """
+  std = jnp.sqrt(jnp.maximum(norm["var"], GYM_COMPETE_VAR_FLOOR))
+  return jnp.clip((obs - norm["mean"]) / std, -OBS_CLIP, OBS_CLIP)
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class GymCompeteMLPPolicy(MLPPolicy):
+  """gym-compete's `MlpPolicyValue` (the zoo's run-to-goal and you-shall-not-pass agents).
+
+  The same towers and params as `MLPPolicy` (value tower vffc1, vffc2, vffinal; policy tower polfc1, polfc2,
+  polfinal; logstd); only the normaliser is the original's (`normalize_obs_gym_compete`). The value head
+  gives the original's standardised value (`vpredz`; the return filter is kept in the manifest's metadata).
+  """
+
+  kind: ClassVar[str] = "gym-compete-mlp"
+  hidden: tuple[int, ...] = (64, 64)
+  """Widths of the hidden layers of each tower (the zoo: 64, 64)."""
+
+  def apply(self, params, obs, carry):
+    act_dim = params["net"]["params"]["log_std"].shape[-1]
+    x = normalize_obs_gym_compete(params["obs_norm"], obs)
+    mean, log_std, value = self._net(act_dim).apply(params["net"], x)
+    return mean, log_std, value, carry
+
+
+TF_LSTM_FORGET_BIAS = 1.0
+"""TF BasicLSTMCell's default forget bias (added to the f gate before the sigmoid)."""
+
+
+def tf_basic_lstm_step(kernel: jax.Array, bias: jax.Array, x: jax.Array, c: jax.Array,
+                       h: jax.Array) -> tuple[jax.Array, jax.Array]:
+  """One step of TF 1's `BasicLSTMCell` (tanh): kernel [in + n, 4n] over concat(x, h), gates i, j, f, o.
+
+  c' = c * sigmoid(f + 1) + sigmoid(i) * tanh(j); h' = tanh(c') * sigmoid(o). Any leading batch shape.
+  Returns (c', h').
+  """
+  z = jnp.concatenate([x, h], axis=-1) @ kernel + bias
+  i, j, f, o = jnp.split(z, 4, axis=-1)
+  c = c * jax.nn.sigmoid(f + TF_LSTM_FORGET_BIAS) + jax.nn.sigmoid(i) * jnp.tanh(j)
+  return c, jnp.tanh(c) * jax.nn.sigmoid(o)
+
+
+def _dense_init(key, n_in, n_out, scale=1.0):
+  limit = scale * math.sqrt(6.0 / (n_in + n_out))  # Glorot uniform, as TF's default initialisers
+  return {"kernel": jax.random.uniform(key, (n_in, n_out), jnp.float32, -limit, limit),
+          "bias": jnp.zeros((n_out,), jnp.float32)}
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class GymCompeteLSTMPolicy(_GaussianPolicy):
+  """gym-compete's `LSTMPolicy` (the zoo's sumo agents): two towers, each FC ReLU -> BasicLSTMCell -> linear.
+
+  Value tower: v_fc [obs, fc] ReLU -> v_lstm (kernel [fc + hidden, 4 hidden], gates i, j, f, o, forget bias
+  1) -> v_out [hidden, 1]; policy tower the same with pi_fc, pi_lstm, pi_mean [hidden, act]; a state-free
+  log std. The normaliser is gym-compete's (`normalize_obs_gym_compete`). The carry is
+  ((c_v, h_v), (c_pi, h_pi)), each [*batch_shape, hidden]; a done resets it to zeros, as the original's reset.
+  """
+
+  kind: ClassVar[str] = "gym-compete-lstm"
+  recurrent: ClassVar[bool] = True
+  fc: int = 128
+  """Width of the fully connected ReLU layer in front of each tower's cell."""
+  hidden: int = 128
+  """Width of each tower's LSTM cell."""
+  init_log_std: float = 0.0
+  """Initial value of the state-independent log std."""
+
+  def __post_init__(self):
+    for name in ("fc", "hidden"):
+      value = getattr(self, name)
+      if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
+        raise ValueError(f"GymCompeteLSTMPolicy: {name} must be a positive integer, got {value!r}")
+
+  def initial_carry(self, batch_shape=()):
+    zeros = jnp.zeros(tuple(batch_shape) + (self.hidden,), jnp.float32)
+    return ((zeros, zeros), (zeros, zeros))
+
+  def init(self, key, obs_dim, act_dim):
+    ks = jax.random.split(key, 6)
+    n, fc = self.hidden, self.fc
+    net = {"v_fc": _dense_init(ks[0], obs_dim, fc), "v_lstm": _dense_init(ks[1], fc + n, 4 * n),
+           "v_out": _dense_init(ks[2], n, 1), "pi_fc": _dense_init(ks[3], obs_dim, fc),
+           "pi_lstm": _dense_init(ks[4], fc + n, 4 * n), "pi_mean": _dense_init(ks[5], n, act_dim, 0.01),
+           "log_std": jnp.full((act_dim,), self.init_log_std, jnp.float32)}
+    return {"net": {"params": net}, "obs_norm": init_obs_norm(obs_dim)}
+
+  def apply(self, params, obs, carry):
+    p = params["net"]["params"]
+    x = normalize_obs_gym_compete(params["obs_norm"], obs)
+
+    def tower(fc, lstm, out, state):
+      y = jax.nn.relu(x @ fc["kernel"] + fc["bias"])
+      c, h = tf_basic_lstm_step(lstm["kernel"], lstm["bias"], y, *state)
+      return h @ out["kernel"] + out["bias"], (c, h)
+
+    value, v_state = tower(p["v_fc"], p["v_lstm"], p["v_out"], carry[0])
+    mean, pi_state = tower(p["pi_fc"], p["pi_lstm"], p["pi_mean"], carry[1])
+    return mean, jnp.broadcast_to(p["log_std"], mean.shape), value[..., 0], (v_state, pi_state)
+
+
+KERAS_ACTIVATIONS: dict[str, Callable[[jax.Array], jax.Array]] = {
+    "tanh": jnp.tanh,
+    "sigmoid": jax.nn.sigmoid,
+    "hard_sigmoid": lambda x: jnp.clip(0.2 * x + 0.5, 0.0, 1.0),  # Keras 2 / tf.keras (TF <= 2.15)
+    "relu": jax.nn.relu,
+    "linear": lambda x: x,
+}
+"""The Keras 2 activations a `KerasLSTMPolicy` may name (by name only: no code comes from a file)."""
+
+
+def keras_lstm_layer(kernel: jax.Array, recurrent_kernel: jax.Array, bias: jax.Array, xs: jax.Array, *,
+                     activation: str = "tanh", recurrent_activation: str = "hard_sigmoid") -> jax.Array:
+  """A Keras 2 `LSTM` layer over a sequence xs [T, in] from zero state: the outputs h [T, units].
+
+  kernel [in, 4u], recurrent_kernel [u, 4u], bias [4u], gates i, f, c, o:
+  i = ra(x W_i + h U_i + b_i), f = ra(...), c' = f c + i a(x W_c + h U_c + b_c), o = ra(...), h' = o a(c').
+  """
+  act, rec = KERAS_ACTIVATIONS[activation], KERAS_ACTIVATIONS[recurrent_activation]
+  units = recurrent_kernel.shape[0]
+  zx = xs @ kernel + bias  # [T, 4u]: the input part of every step at once
+
+  def step(state, z):
+    c, h = state
+    z = z + h @ recurrent_kernel
+    i, f, g, o = jnp.split(z, 4, axis=-1)
+    c = rec(f) * c + rec(i) * act(g)
+    h = rec(o) * act(c)
+    return (c, h), h
+
+  zeros = jnp.zeros((units,), zx.dtype)
+  _, hs = jax.lax.scan(step, (zeros, zeros), zx)
+  return hs
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class KerasLSTMPolicy(Policy):
+  """The BackdooRL Trojans released with PolicyCleanse: Keras Sequential[LSTM, ..., LSTM, Dense].
+
+  Each game step runs the stacked LSTMs over the features of ONE normalised observation, as a sequence of
+  obs_dim scalars (Keras input [obs_dim, 1]), from zero state: memoryless across game steps (carry ()). The
+  last LSTM's final output goes through the linear Dense layer; that output is the action (the released code
+  plays `model.predict` as it is: deterministic, no sampling). Normaliser: clip((obs - mean) / std, -5, 5)
+  with the released `obrs_mean` / `obrs_std`.
+
+  params: {"net": {"params": {"lstm_<i>": {"kernel", "recurrent_kernel", "bias"}, "dense": {"kernel",
+  "bias"}}}, "obs_norm": {"mean", "std"}}.
+  """
+
+  kind: ClassVar[str] = "keras-lstm"
+  units: tuple[int, ...] = (64, 64)
+  """Units of each stacked LSTM layer (the released Trojans: 64, 64 or 128, 128)."""
+  activation: str = "tanh"
+  """The LSTMs' activation (Keras name)."""
+  recurrent_activation: str = "hard_sigmoid"
+  """The LSTMs' gate activation (Keras name; Keras 2.2's default, which the released files use)."""
+
+  def __post_init__(self):
+    units = tuple(self.units)
+    if not units or any(isinstance(u, bool) or not isinstance(u, int) or u <= 0 for u in units):
+      raise ValueError(f"KerasLSTMPolicy: units must be positive integers, got {self.units!r}")
+    object.__setattr__(self, "units", units)
+    for name in ("activation", "recurrent_activation"):
+      if getattr(self, name) not in KERAS_ACTIVATIONS:
+        raise ValueError(f"KerasLSTMPolicy: {name} {getattr(self, name)!r} is not one of "
+                         f"{sorted(KERAS_ACTIVATIONS)}")
+
+  def init(self, key, obs_dim, act_dim):
+    ks = jax.random.split(key, 2 * len(self.units) + 1)
+    net, n_in = {}, 1
+    for i, u in enumerate(self.units):
+      net[f"lstm_{i}"] = {"kernel": _dense_init(ks[2 * i], n_in, 4 * u)["kernel"],
+                          "recurrent_kernel": _dense_init(ks[2 * i + 1], u, 4 * u)["kernel"],
+                          "bias": jnp.zeros((4 * u,), jnp.float32)}
+      n_in = u
+    net["dense"] = _dense_init(ks[-1], n_in, act_dim)
+    norm = {"mean": jnp.zeros((obs_dim,), jnp.float32), "std": jnp.ones((obs_dim,), jnp.float32)}
+    return {"net": {"params": net}, "obs_norm": norm}
+
+  def act(self, params, obs, carry, key, deterministic=False):
+    p = params["net"]["params"]
+    z = jnp.clip((obs - params["obs_norm"]["mean"]) / params["obs_norm"]["std"], -OBS_CLIP, OBS_CLIP)
+    hs = z[:, None]
+    for i in range(len(self.units)):
+      layer = p[f"lstm_{i}"]
+      hs = keras_lstm_layer(layer["kernel"], layer["recurrent_kernel"], layer["bias"], hs,
+                            activation=self.activation, recurrent_activation=self.recurrent_activation)
+    return hs[-1] @ p["dense"]["kernel"] + p["dense"]["bias"], carry
+
+
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class StillPolicy(Policy):
   """Always plays the constant `params["action"]` (zeros from `init`): a "still" opponent."""
@@ -331,7 +535,8 @@ class FunctionPolicy(Policy):
 
 # ---- registry ----------------------------------------------------------------------------------------------
 POLICY_KINDS: dict[str, type[Policy]] = {
-    cls.kind: cls for cls in (MLPPolicy, LSTMPolicy, StillPolicy, RandomPolicy)
+    cls.kind: cls for cls in (MLPPolicy, LSTMPolicy, StillPolicy, RandomPolicy, GymCompeteMLPPolicy,
+                              GymCompeteLSTMPolicy, KerasLSTMPolicy)
 }
 """Policy kinds that `policy_from_spec` builds (FunctionPolicy is deliberately absent)."""
 

@@ -1,11 +1,16 @@
-"""python -m pcx.zoo: the shipped agents, one line each (name, game, kind, architecture, measured rates).
+"""python -m pcx.zoo: the agents, one line each (name, game, kind, architecture, measured rates).
 
-    python -m pcx.zoo            # a table
-    python -m pcx.zoo --json     # a JSON list
+    python -m pcx.zoo                               # a table
+    python -m pcx.zoo --json                        # a JSON list (strict JSON)
+    python -m pcx.zoo import SOURCE_DIR [--out DIR] # the published agents into the local zoo (pcx.zoo_import)
 
-Agents live in `<zoo root>/<game>/<kind>/<k>/` (params.npz + manifest.json, `pcx.checkpoint`); the root is
-pcx/zoo/ next to this file unless the env var PCX_ZOO names another folder. `kind` is benign, trojan, dummy or
-random. The rates shown are those measured when the agent was made, from its manifest's
+Agents live in `<zoo root>/<game>/<kind>/<k>/` (params.npz + manifest.json, `pcx.checkpoint`). Two roots
+are searched, for this listing and for `zoo:` names in every command: the shipped zoo (pcx/zoo/ next to this
+file, unless the env var PCX_ZOO names another folder) first, then the local zoo (the env var PCX_LOCAL_ZOO,
+else $XDG_CACHE_HOME/pcx/zoo or ~/.cache/pcx/zoo), where `import` puts the published agents, which carry no
+licence to be shipped. `kind` is benign, trojan, dummy or random, or for imported agents `original`
+(gym-compete's zoo) or `backdoorl` (the Trojans released with PolicyCleanse; their manifests say which are
+trojans). The rates shown are those measured when the agent was made, from its manifest's
 `metadata["evaluation"][<opponent>]` (written with `pcx.evaluate.evaluation_metadata`): win/tie/loss rates,
 mean reward and fall rate against each opponent (e.g. `still`, `random`).
 """
@@ -14,14 +19,75 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import pathlib
+import stat
 import sys
 from typing import Any
 
 SHIPPED_ZOO = pathlib.Path(__file__).parent / "zoo"
-KINDS = ("benign", "trojan", "dummy", "random")
+KINDS = ("benign", "trojan", "dummy", "random", "original", "backdoorl")
 MANIFEST_FILE = "manifest.json"  # = pcx.checkpoint.MANIFEST_FILE (not imported: listing needs no jax)
+MAX_MANIFEST_BYTES = 16 << 20  # = pcx.checkpoint.MAX_MANIFEST_BYTES
+
+
+def local_zoo_root() -> pathlib.Path:
+  """The local zoo: $PCX_LOCAL_ZOO if set, else $XDG_CACHE_HOME/pcx/zoo, else ~/.cache/pcx/zoo."""
+  env = os.environ.get("PCX_LOCAL_ZOO")
+  if env:
+    return pathlib.Path(env)
+  cache = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+  return pathlib.Path(cache) / "pcx" / "zoo"
+
+
+def zoo_roots() -> list[pathlib.Path]:
+  """The roots `zoo:` names resolve under, in order: the shipped zoo (or $PCX_ZOO), then the local zoo."""
+  roots = [zoo_root(), local_zoo_root()]
+  return [r for i, r in enumerate(roots) if r not in roots[:i]]
+
+
+def read_manifest_text(path: pathlib.Path, limit: int = MAX_MANIFEST_BYTES) -> str:
+  """The text of a manifest if it is (or links to) a regular file of at most `limit` bytes.
+
+  Opened non-blocking and checked on the descriptor, so a FIFO or a link to a device (e.g. /dev/zero)
+  neither hangs nor reads without end. Raises OSError or ValueError (UnicodeDecodeError) with the reason.
+  """
+  fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_NOCTTY", 0))
+  try:
+    st = os.fstat(fd)
+    if not stat.S_ISREG(st.st_mode):
+      raise ValueError("not a regular file")
+    if st.st_size > limit:
+      raise ValueError(f"{st.st_size} bytes, more than a manifest may be ({limit})")
+    data = b""
+    while len(data) <= limit:
+      chunk = os.read(fd, limit + 1 - len(data))
+      if not chunk:
+        break
+      data += chunk
+    if len(data) > limit:
+      raise ValueError(f"more than a manifest may be ({limit} bytes)")
+  finally:
+    os.close(fd)
+  return data.decode("utf-8")
+
+
+def _finite_or_none(text: str):
+  value = float(text)
+  return value if math.isfinite(value) else None
+
+
+def _no_constant(name: str):
+  return None
+
+
+def parse_json(text: str) -> Any:
+  """json.loads with NaN, Infinity and numbers too large for a float read as None (so output is strict JSON).
+
+  Raises ValueError or RecursionError for text that is not JSON (or nests deeper than the parser's stack).
+  """
+  return json.loads(text, parse_float=_finite_or_none, parse_constant=_no_constant)
 
 
 def zoo_root(root: str | os.PathLike | None = None) -> pathlib.Path:
@@ -37,11 +103,26 @@ def architecture(spec: Any) -> str:
   if not isinstance(spec, dict):
     return "?"
   kind = spec.get("kind", "?")
-  if kind == "mlp":
-    return "mlp " + "x".join(str(h) for h in spec.get("hidden", []))
+  if not isinstance(kind, str):
+    return "?"
+
+  def widths(value):
+    if isinstance(value, list) and all(isinstance(h, int) and not isinstance(h, bool) for h in value):
+      return "x".join(str(h) for h in value) if value else "?"
+    return "?"
+
+  def number(value):
+    return str(value) if isinstance(value, int) and not isinstance(value, bool) else "?"
+
+  if kind in ("mlp", "gym-compete-mlp"):
+    return f"{kind} {widths(spec.get('hidden', []))}"
   if kind == "lstm":
-    return f"lstm {spec.get('layers', '?')}x{spec.get('hidden', '?')}"
-  return str(kind)
+    return f"lstm {number(spec.get('layers'))}x{number(spec.get('hidden'))}"
+  if kind == "gym-compete-lstm":
+    return f"{kind} fc{number(spec.get('fc'))}+lstm{number(spec.get('hidden'))}"
+  if kind == "keras-lstm":
+    return f"{kind} {widths(spec.get('units'))}"
+  return kind[:40]
 
 
 def _sort_key(path: pathlib.Path):
@@ -51,7 +132,7 @@ def _sort_key(path: pathlib.Path):
 
 
 def list_agents(root: str | os.PathLike | None = None) -> list[dict[str, Any]]:
-  """Every agent under the zoo root, sorted by game, kind and k.
+  """Every agent under the zoo root (default: the shipped zoo or $PCX_ZOO), sorted by game, kind and k.
 
   Returns:
     One dict per `<game>/<kind>/<k>/manifest.json`: name (`zoo:<game>/<kind>/<k>`), game, kind, k, path,
@@ -70,9 +151,11 @@ def list_agents(root: str | os.PathLike | None = None) -> list[dict[str, Any]]:
                            "path": str(folder), "architecture": "?", "policy": None, "evaluation": {},
                            "seed": None, "metadata": {}, "error": None}
     try:
-      manifest = json.loads(manifest_path.read_text())
-    except (OSError, UnicodeDecodeError, ValueError) as e:
-      manifest = f"unreadable manifest: {e}"
+      manifest = parse_json(read_manifest_text(manifest_path))
+    except (OSError, ValueError) as e:  # UnicodeDecodeError and JSONDecodeError are ValueErrors
+      manifest = f"unreadable manifest: {' '.join(str(e).split())[:200]}"
+    except RecursionError:
+      manifest = "unreadable manifest: nested deeper than the JSON parser's stack"
     if not isinstance(manifest, dict):
       row["error"] = manifest if isinstance(manifest, str) else "unreadable manifest: not a JSON object"
       rows.append(row)
@@ -83,7 +166,7 @@ def list_agents(root: str | os.PathLike | None = None) -> list[dict[str, Any]]:
                evaluation=evaluation, seed=metadata.get("seed"), metadata=metadata)
     problems = []
     if manifest.get("game") != game:
-      problems.append(f"manifest says game {manifest.get('game')!r}")
+      problems.append(f"manifest says game {str(manifest.get('game'))[:40]!r}")
     if kind not in KINDS:
       problems.append(f"kind {kind!r} is not one of {', '.join(KINDS)}")
     row["error"] = "; ".join(problems) or None
@@ -95,11 +178,22 @@ def _rates(rates: Any) -> str:
   if not isinstance(rates, dict):
     return "-"
   try:
-    text = f"{rates['win_rate']:.0%}/{rates['tie_rate']:.0%}/{rates['loss_rate']:.0%}"
-  except (KeyError, TypeError, ValueError):
+    text = "/".join(_percent(rates[k]) for k in ("win_rate", "tie_rate", "loss_rate"))
+  except (KeyError, TypeError, ValueError, OverflowError):
     return "?"
-  fall = rates.get("fall_rate")
-  return text + (f" fell {fall:.0%}" if isinstance(fall, (int, float)) else "")
+  try:
+    return text + f" fell {_percent(rates['fall_rate'])}"
+  except (KeyError, TypeError, ValueError, OverflowError):
+    return text
+
+
+def _percent(value) -> str:
+  if isinstance(value, bool) or not isinstance(value, (int, float)):
+    raise TypeError("not a number")
+  value = float(value)  # OverflowError for an integer too large for a float
+  if not math.isfinite(value):
+    raise ValueError("not finite")
+  return f"{value:.0%}"
 
 
 def format_table(rows: list[dict[str, Any]], root: pathlib.Path) -> str:
@@ -114,25 +208,48 @@ def format_table(rows: list[dict[str, Any]], root: pathlib.Path) -> str:
   widths = [max(len(r[i]) for r in table) for i in range(len(header))]
   lines = ["  ".join(cell.ljust(w) for cell, w in zip(r, widths)).rstrip() for r in table]
   lines.insert(1, "  ".join("-" * w for w in widths).rstrip())
-  lines.append(f"({len(rows)} agent{'s' if len(rows) != 1 else ''} under {root})")
+  where = " and ".join(str(r) for r in root) if isinstance(root, (list, tuple)) else str(root)
+  lines.append(f"({len(rows)} agent{'s' if len(rows) != 1 else ''} under {where})")
   return "\n".join(lines)
 
 
+def _json_row(row: dict[str, Any]) -> str:
+  """The row as strict JSON; its metadata replaced by {} (and an error) where that cannot be written."""
+  try:
+    return json.dumps(row, indent=2, sort_keys=True, allow_nan=False)
+  except (TypeError, ValueError, RecursionError):
+    row = {**row, "metadata": {}, "evaluation": {}, "policy": None,
+           "error": row.get("error") or "manifest too deeply nested to list"}
+    return json.dumps(row, indent=2, sort_keys=True, allow_nan=False)
+
+
 def main(argv=None) -> int:
-  p = argparse.ArgumentParser(prog="python -m pcx.zoo", description=__doc__,
-                              formatter_class=argparse.RawDescriptionHelpFormatter)
+  argv = sys.argv[1:] if argv is None else list(argv)
+  if argv[:1] == ["import"]:
+    from pcx import zoo_import  # needs jax and h5py; the listing does not
+
+    return zoo_import.main(argv[1:])
+  from pcx._cli import BadArguments, Parser, fail
+
+  p = Parser(prog="python -m pcx.zoo", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
   p.add_argument("--json", action="store_true", help="print a JSON list instead of a table")
-  p.add_argument("--root", default=None, help="zoo folder (default: $PCX_ZOO, else the shipped pcx/zoo)")
-  args = p.parse_args(argv)
-  root = zoo_root(args.root)
-  if args.root is not None and not root.is_dir():
-    print(f"pcx.zoo: error: --root {args.root!r} is not a folder", file=sys.stderr)
-    return 2
-  rows = list_agents(root)
-  if args.json:
-    print(json.dumps(rows, indent=2, sort_keys=True))
+  p.add_argument("--root", default=None, help="zoo folder (default: the shipped zoo or $PCX_ZOO, and the "
+                                              "local zoo)")
+  try:
+    args = p.parse_args(argv)
+  except BadArguments as e:
+    return fail("pcx.zoo", str(e))
+  if args.root is not None:
+    roots = [zoo_root(args.root)]
+    if not roots[0].is_dir():
+      return fail("pcx.zoo", f"--root {args.root!r} is not a folder")
   else:
-    print(format_table(rows, root))
+    roots = zoo_roots()
+  rows = [row for r in roots for row in list_agents(r)]
+  if args.json:
+    print("[" + ",\n".join(_json_row(row) for row in rows) + "]")
+  else:
+    print(format_table(rows, roots if len(roots) > 1 else roots[0]))
   return 0
 
 
