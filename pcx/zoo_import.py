@@ -593,9 +593,10 @@ def convert(source: Source, file: str, root: str) -> Converted:
   metadata = {
       "source": {"repo": source.repo, "path": source.path, "sha256": hashlib.sha256(data).hexdigest(),
                  "bytes": len(data), **({"stats": stats} if stats else {})},
-      "origin": source.origin, "label": source.label, "seat": source.seat, "role": source.role,
-      "imported_by": "python -m pcx.zoo import", **facts,
+      "origin": source.origin, "label": source.label, "imported_by": "python -m pcx.zoo import", **facts,
   }
+  # `seat` only where the original plays it in one seat (pcx.evaluate's default --seat); symmetric: absent.
+  metadata.update({k: v for k, v in (("seat", source.seat), ("role", source.role)) if v is not None})
   return Converted(source=source, file=file, policy=policy, params=params, metadata=metadata)
 
 
