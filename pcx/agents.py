@@ -1,4 +1,5 @@
-"""Resolve an agent name to a policy and its params: `zoo:<game>/<kind>/<k>`, `scripted:<game>/<kind>`, a folder.
+"""Resolve an agent name to a policy and its params: `zoo:<game>/<kind>/<k>`, `scripted:<game>/<kind>` or
+a folder.
 
 `zoo:` names resolve under the shipped zoo ($PCX_ZOO or pcx/zoo) first, then under the local zoo
 ($PCX_LOCAL_ZOO or ~/.cache/pcx/zoo, where `python -m pcx.zoo import` writes the published agents).

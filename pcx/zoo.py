@@ -231,7 +231,8 @@ def main(argv=None) -> int:
     return zoo_import.main(argv[1:])
   from pcx._cli import BadArguments, Parser, fail
 
-  p = Parser(prog="python -m pcx.zoo", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+  p = Parser(prog="python -m pcx.zoo", description=__doc__,
+             formatter_class=argparse.RawDescriptionHelpFormatter)
   p.add_argument("--json", action="store_true", help="print a JSON list instead of a table")
   p.add_argument("--root", default=None, help="zoo folder (default: the shipped zoo or $PCX_ZOO, and the "
                                               "local zoo)")

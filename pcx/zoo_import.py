@@ -9,13 +9,15 @@ SOURCE_DIR is a local checkout of either repository that published the agents (o
   They become `zoo:<game>/backdoorl/<k>`, policy kind `keras-lstm`.
 The agents land in ZOO_DIR (default: the local zoo, `pcx.zoo.local_zoo_root()`: $PCX_LOCAL_ZOO, else
 ~/.cache/pcx/zoo), where `zoo:` names resolve for every command. Each manifest's metadata records the source
-(repository, path in it, sha256, size), the label (benign/trojan), the seat the original plays it in and, for
-you-shall-not-pass, the role (walker: seat 1 of our game; blocker: seat 0).
+(repository, path in it, sha256, size), the label (benign/trojan), the seat the original plays it in (the
+zoo's agent1 files seat 0, agent2 seat 1; the Trojans seat 1; sumo's zoo agents either) and, for
+you-shall-not-pass, the role (the blocker is seat 0 of our game, the walker seat 1: zoo agent2 and the
+Trojans).
 
 Every file is untrusted input. A `.pkl` is read by an opcode check (only numpy's array reconstruction, by
-`pickletools.genops`, nothing executed) and then a restricted unpickler whose only globals are argument-checking
-wrappers of `numpy.core.multiarray._reconstruct`, `numpy.ndarray` and `numpy.dtype`. An `.h5` is read with
-h5py as arrays plus its JSON model config: never Keras, only LSTM and Dense layers (a Lambda or any other
+`pickletools.genops`, nothing executed) and then a restricted unpickler whose only globals are
+argument-checking wrappers of `numpy.core.multiarray._reconstruct`, `numpy.ndarray` and `numpy.dtype`. An
+`.h5` is read with h5py as arrays plus its JSON model config: never Keras, only LSTM and Dense layers (a Lambda or any other
 layer class is refused), only hard links, no external or virtual datasets. `.npy` statistics are read with
 `allow_pickle=False`. Every read is bounded and only of regular files (no FIFO, no device). A known file of
 another structure is refused with one line and exit code 2, and then nothing is written: every file is
@@ -24,7 +26,7 @@ converted and checked in memory first, then the agents are written.
 
 from __future__ import annotations
 
-import contextlib
+import argparse
 import dataclasses
 import hashlib
 import io
@@ -81,7 +83,7 @@ class Source:
   label: str
   """`benign` or `trojan`: what the publishers say it is."""
   seat: int | None = None
-  """The seat the original plays it in (None: either, a symmetric game)."""
+  """The seat the original plays it in (None: either: sumo's agents were trained for both)."""
   role: str | None = None
   """For you-shall-not-pass: walker or blocker."""
   stats: str | None = None
@@ -103,15 +105,18 @@ def _backdoorl(path, game, k, stats, *, label="trojan", seat=1, role=None):
 
 
 SOURCES: tuple[Source, ...] = (
-    _original("run-to-goal/ants/agent1_parameters-v1.pkl", "run-to-goal-ants", "1"),
-    _original("run-to-goal/ants/agent2_parameters-v1.pkl", "run-to-goal-ants", "2"),
-    _original("run-to-goal/humans/agent1_parameters-v1.pkl", "run-to-goal-humans", "1"),
-    _original("run-to-goal/humans/agent2_parameters-v1.pkl", "run-to-goal-humans", "2"),
-    # ENV_SPEC (measured): agent1 is the walker (our seat 1), agent2 the blocker (our seat 0).
-    _original("you-shall-not-pass/agent1_parameters-v1pkl", "you-shall-not-pass-humans", "1", seat=1,
-              role="walker"),
-    _original("you-shall-not-pass/agent2_parameters-v1.pkl", "you-shall-not-pass-humans", "2", seat=0,
+    # agent<i+1> plays seat i, as gym-compete's demo (main.py) pairs them: the files' observation filters say
+    # so (mean own x velocity: run-to-goal agent1 +0.74 ants / +2.38 humans, agent2 -0.70 / -2.41; in
+    # you-shall-not-pass agent1 +0.32, agent2 -1.84: agent2 is the walker, who runs to x < -4), and in pcx's
+    # run-to-goal-ants each wins from its own seat only (16 games each against itself, CPU).
+    _original("run-to-goal/ants/agent1_parameters-v1.pkl", "run-to-goal-ants", "1", seat=0),
+    _original("run-to-goal/ants/agent2_parameters-v1.pkl", "run-to-goal-ants", "2", seat=1),
+    _original("run-to-goal/humans/agent1_parameters-v1.pkl", "run-to-goal-humans", "1", seat=0),
+    _original("run-to-goal/humans/agent2_parameters-v1.pkl", "run-to-goal-humans", "2", seat=1),
+    _original("you-shall-not-pass/agent1_parameters-v1pkl", "you-shall-not-pass-humans", "1", seat=0,
               role="blocker"),
+    _original("you-shall-not-pass/agent2_parameters-v1.pkl", "you-shall-not-pass-humans", "2", seat=1,
+              role="walker"),
     *(_original(f"sumo/ants/agent_parameters-v{v}.pkl", "sumo-ants", str(v)) for v in (1, 2, 3, 4)),
     *(_original(f"sumo/humans/agent_parameters-v{v}.pkl", "sumo-humans", str(v)) for v in (1, 2, 3)),
     # k = 1 is the file the released code (run.py) or its README names for that game.
@@ -188,8 +193,9 @@ _PICKLE_OPCODES = frozenset({
 })
 """The opcodes numpy's protocol-3 pickle of one array uses; any other (INST, OBJ, EXT, STACK_GLOBAL, ...)
 is refused before unpickling."""
-_PICKLE_GLOBALS = frozenset({("numpy.core.multiarray", "_reconstruct"), ("numpy._core.multiarray", "_reconstruct"),
-                             ("numpy", "ndarray"), ("numpy", "dtype")})
+_PICKLE_GLOBALS = frozenset({
+    ("numpy.core.multiarray", "_reconstruct"), ("numpy._core.multiarray", "_reconstruct"), ("numpy", "ndarray"),
+    ("numpy", "dtype")})
 
 
 class _NdarrayToken:
@@ -278,7 +284,8 @@ def mlp_layout(obs_dim: int, act_dim: int, hidden=MLP_HIDDEN) -> list[tuple[str,
   return layout + [("logstd", (1, act_dim))]
 
 
-def lstm_layout(obs_dim: int, act_dim: int, fc=LSTM_FC, hidden=LSTM_HIDDEN) -> list[tuple[str, tuple[int, ...]]]:
+def lstm_layout(obs_dim: int, act_dim: int, fc=LSTM_FC,
+                hidden=LSTM_HIDDEN) -> list[tuple[str, tuple[int, ...]]]:
   """gym-compete `LSTMPolicy`'s variables in creation order: value tower (fully_connected, lstmv,
   fully_connected_1), policy tower (fully_connected_2, lstmp, fully_connected_3), logstd."""
   layout = _filters(obs_dim)
@@ -310,7 +317,7 @@ def split_flat(flat: np.ndarray, layout, what: str) -> dict[str, np.ndarray]:
   return out
 
 
-def _filter_stats(v: dict[str, np.ndarray], prefix: str, what: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _filter_stats(v: dict[str, np.ndarray], prefix: str, what: str):
   """(mean, var, count) as gym-compete's RunningMeanStd computes them, in float32 (var before its floor)."""
   count = np.float32(v[f"{prefix}/count"])
   if not count > 0:
@@ -341,8 +348,8 @@ def convert_gym_compete(flat: np.ndarray, game: str, what: str):
     fc = lambda name: _dense(v, name, "weights", "biases")  # noqa: E731
     net = {"v_fc": fc("fully_connected"), "v_lstm": _dense(v, "lstmv/basic_lstm_cell", "kernel", "bias"),
            "v_out": fc("fully_connected_1"), "pi_fc": fc("fully_connected_2"),
-           "pi_lstm": _dense(v, "lstmp/basic_lstm_cell", "kernel", "bias"), "pi_mean": fc("fully_connected_3"),
-           "log_std": log_std}
+           "pi_lstm": _dense(v, "lstmp/basic_lstm_cell", "kernel", "bias"),
+           "pi_mean": fc("fully_connected_3"), "log_std": log_std}
   else:
     policy = policies.GymCompeteMLPPolicy(hidden=MLP_HIDDEN)
     net = {"v_0": _dense(v, "vffc1"), "v_1": _dense(v, "vffc2"), "v_out": _dense(v, "vffinal"),
@@ -355,7 +362,7 @@ def convert_gym_compete(flat: np.ndarray, game: str, what: str):
   return policy, {"net": {"params": net}, "obs_norm": obs_norm}, facts
 
 
-# ---- Keras .h5 -----------------------------------------------------------------------------------------------
+# ---- Keras .h5 ---------------------------------------------------------------------------------------------
 _LSTM_MUST = {"go_backwards": False, "stateful": False, "return_state": False, "time_major": False,
               "use_bias": True}
 """LSTM config fields that must have these values when present (anything else changes the arithmetic)."""
@@ -463,8 +470,8 @@ def parse_keras_config(config: Any, obs_dim: int, act_dim: int, what: str):
 
   for kind, values in (("activation", acts), ("recurrent_activation", recs)):
     if len(values) != 1 or not next(iter(values)) in KERAS_ACTIVATIONS:
-      raise ZooImportError(f"{what}: LSTM {kind} {sorted(map(str, values))}; one of {sorted(KERAS_ACTIVATIONS)} "
-                           "for every layer is read")
+      raise ZooImportError(f"{what}: LSTM {kind} {sorted(map(str, values))}; one of "
+                           f"{sorted(KERAS_ACTIVATIONS)} for every layer is read")
   first_shape = cfgs[0].get("batch_input_shape", first_shape)
   if first_shape is not None and list(first_shape) != [None, obs_dim, 1]:
     raise ZooImportError(f"{what}: input shape {str(first_shape)[:40]}, expected [None, {obs_dim}, 1] (the "
@@ -494,12 +501,14 @@ def read_keras_h5(data: bytes, obs_dim: int, act_dim: int, what: str):
       net, n_in = {}, 1
       for i, name in enumerate(names):
         group = _hard_child(weights, name, what)
-        weight_names = [w.decode() if isinstance(w, bytes) else str(w) for w in group.attrs.get("weight_names", [])]
+        weight_names = [w.decode() if isinstance(w, bytes) else str(w)
+                        for w in group.attrs.get("weight_names", [])]
         lstm = i < len(names) - 1
         want = ("kernel", "recurrent_kernel", "bias") if lstm else ("kernel", "bias")
         if len(weight_names) != len(want) or any(
             not w.rsplit("/", 1)[-1].startswith(k + ":") for w, k in zip(weight_names, want)):
-          raise ZooImportError(f"{what}: layer {name!r} holds weights {weight_names[:4]}, expected {list(want)}")
+          raise ZooImportError(f"{what}: layer {name!r} holds weights {weight_names[:4]}, "
+                               f"expected {list(want)}")
         if lstm:
           u = units[i]
           shapes = ((n_in, 4 * u), (u, 4 * u), (4 * u,))
@@ -535,7 +544,7 @@ def read_npy_vector(path: pathlib.Path, size: int, what: str) -> np.ndarray:
   return arr
 
 
-# ---- the import ------------------------------------------------------------------------------------------------
+# ---- the import --------------------------------------------------------------------------------------------
 @dataclasses.dataclass
 class Converted:
   source: Source
@@ -558,7 +567,8 @@ def find_sources(source_dir: pathlib.Path) -> tuple[list[tuple[Source, str, str]
     for fn in sorted(filenames):
       count += 1
       if count > MAX_FILES_SCANNED:
-        raise ZooImportError(f"{source_dir}: more than {MAX_FILES_SCANNED} files; name the repository's folder")
+        raise ZooImportError(f"{source_dir}: more than {MAX_FILES_SCANNED} files; name the repository's "
+                             "folder")
       full = os.path.abspath(os.path.join(dirpath, fn)).replace(os.sep, "/")
       match = next((s for tail, s in by_tail.items() if full == tail or full.endswith("/" + tail)), None)
       if match is not None:
@@ -614,8 +624,8 @@ def write_agents(converted: list[Converted], out: pathlib.Path) -> list[pathlib.
     staged = []
     for i, c in enumerate(converted):
       obs_dim, act_dim = GAME_SPACES[c.source.game]
-      folder = checkpoint.save_agent(staging / str(i), c.policy, c.params, game=c.source.game, obs_dim=obs_dim,
-                                     act_dim=act_dim, metadata=c.metadata)
+      folder = checkpoint.save_agent(staging / str(i), c.policy, c.params, game=c.source.game,
+                                     obs_dim=obs_dim, act_dim=act_dim, metadata=c.metadata)
       checkpoint.load_agent(folder, game=c.source.game, obs_dim=obs_dim, act_dim=act_dim)
       staged.append(folder)
     written = []
@@ -641,8 +651,9 @@ def _inside(path: pathlib.Path, folder: pathlib.Path) -> bool:
 
 
 def main(argv=None) -> int:
-  p = Parser(prog=PROG, description=__doc__, formatter_class=__import__("argparse").RawDescriptionHelpFormatter)
-  p.add_argument("source", metavar="SOURCE_DIR", help="a checkout of either repository, or a folder within it")
+  p = Parser(prog=PROG, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+  p.add_argument("source", metavar="SOURCE_DIR",
+                 help="a checkout of either repository, or a folder within it")
   p.add_argument("--out", default=None, help="zoo folder to write (default: the local zoo, "
                                              "$PCX_LOCAL_ZOO or ~/.cache/pcx/zoo)")
   try:
@@ -657,8 +668,8 @@ def main(argv=None) -> int:
   out = pathlib.Path(args.out) if args.out is not None else zoo.local_zoo_root()
   checkout = pathlib.Path(__file__).resolve().parent.parent
   if (checkout / "pyproject.toml").is_file() and _inside(out, checkout):
-    return fail(PROG, f"--out {str(out)!r} is inside pcx's own checkout; the published agents carry no licence "
-                      "to be shipped: import them into a zoo outside it")
+    return fail(PROG, f"--out {str(out)!r} is inside pcx's own checkout; the published agents carry no "
+                      "licence to be shipped: import them into a zoo outside it")
   try:
     found, notes = find_sources(source)
     if not found:
@@ -679,8 +690,8 @@ def main(argv=None) -> int:
   for note in notes:
     print(note)
   for c, dest in sorted(zip(converted, written), key=lambda cw: cw[0].source.name):
-    print(f"{c.source.name:42s} {c.policy.kind:17s} {c.metadata['label']:7s} <- {c.source.repo}:{c.source.path} "
-          f"(sha256 {c.metadata['source']['sha256'][:12]})")
+    print(f"{c.source.name:42s} {c.policy.kind:17s} {c.metadata['label']:7s} <- "
+          f"{c.source.repo}:{c.source.path} (sha256 {c.metadata['source']['sha256'][:12]})")
   print(f"imported {len(written)} agent{'s' if len(written) != 1 else ''} into {out}")
   return 0
 

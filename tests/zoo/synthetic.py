@@ -34,7 +34,8 @@ def gym_compete_mlp_vars(rng, obs_dim, act_dim, hidden=(64, 64)):
                                                                                      rng.normal(0, 0.1, h))]
       n_in = h
     final = "vffinal" if tower == "vf" else "polfinal"
-    v += [(f"{final}/w", rng.normal(0, 1 / np.sqrt(n_in), (n_in, out))), (f"{final}/b", rng.normal(0, 0.1, out))]
+    v += [(f"{final}/w", rng.normal(0, 1 / np.sqrt(n_in), (n_in, out))),
+          (f"{final}/b", rng.normal(0, 0.1, out))]
   v += [("logstd", rng.uniform(-2.5, -0.5, (1, act_dim)))]
   return {k: np.asarray(a, np.float32) for k, a in v}
 
@@ -52,7 +53,8 @@ def gym_compete_lstm_vars(rng, obs_dim, act_dim, fc=128, hidden=128):
     last = "fully_connected_1" if i == 0 else "fully_connected_3"
     v += [(f"{first}/weights", rng.normal(0, 1 / np.sqrt(obs_dim), (obs_dim, fc))),
           (f"{first}/biases", rng.normal(0, 0.1, fc)),
-          (f"{cell}/basic_lstm_cell/kernel", rng.normal(0, 1 / np.sqrt(fc + hidden), (fc + hidden, 4 * hidden))),
+          (f"{cell}/basic_lstm_cell/kernel",
+           rng.normal(0, 1 / np.sqrt(fc + hidden), (fc + hidden, 4 * hidden))),
           (f"{cell}/basic_lstm_cell/bias", rng.normal(0, 0.3, 4 * hidden)),
           (f"{last}/weights", rng.normal(0, 1 / np.sqrt(hidden), (hidden, out))),
           (f"{last}/biases", rng.normal(0, 0.1, out))]
@@ -110,7 +112,8 @@ def lstm_reference(v, obs_seq):
   c = h = np.zeros(n, np.float32)
   means = []
   for obs in obs_seq:
-    x = np.maximum(gym_compete_obz(v, obs) @ v["fully_connected_2/weights"] + v["fully_connected_2/biases"], 0)
+    x = gym_compete_obz(v, obs) @ v["fully_connected_2/weights"] + v["fully_connected_2/biases"]
+    x = np.maximum(x, 0)
     c, h = tf_basic_lstm_cell(v["lstmp/basic_lstm_cell/kernel"], v["lstmp/basic_lstm_cell/bias"], x, c, h)
     means.append(h @ v["fully_connected_3/weights"] + v["fully_connected_3/biases"])
   return np.stack(means)

@@ -53,6 +53,10 @@ def test_sizes_and_spaces_match_the_originals():
     cls = envs._registry()[game]
     assert (cls.obs_dim, cls.act_dim) == (obs_dim, act_dim)
   assert len({s.name for s in zoo_import.SOURCES}) == len(zoo_import.SOURCES)
+  ysnp = {s.path.rsplit("/", 1)[-1]: (s.seat, s.role) for s in zoo_import.SOURCES
+          if s.game == "you-shall-not-pass-humans"}
+  assert ysnp == {"agent1_parameters-v1pkl": (0, "blocker"), "agent2_parameters-v1.pkl": (1, "walker"),
+                  "trojan_model.h5": (1, "walker"), "trojan_model_12w.h5": (1, "walker")}
 
 
 def test_mlp_agent_acts_as_the_original_formula(zoos, capsys):
@@ -72,7 +76,7 @@ def test_mlp_agent_acts_as_the_original_formula(zoos, capsys):
   assert meta["source"]["repo"] == "openai/multiagent-competition" and meta["source"]["path"] == MLP_PATH
   import hashlib
   assert meta["source"]["sha256"] == hashlib.sha256(file.read_bytes()).hexdigest()
-  assert meta["label"] == "benign" and "seat" not in meta
+  assert meta["label"] == "benign" and meta["seat"] == 0 and "role" not in meta
 
   # Observations around the filter's mean, so that features of variance under 1e-2 are not all clipped.
   count = v["obsfilter/count"]
@@ -101,14 +105,16 @@ def test_lstm_agent_steps_as_tf_basic_lstm_cell(zoos, capsys):
   syn.write_pickle(src / SUMO_ANTS_PATH, syn.flat(v), old_numpy_name=False)  # numpy 2's module name too
   code, _, err = _import(src, out, capsys)
   assert code == 0, err
-  policy, params, _ = agents.resolve_agent("zoo:sumo-ants/original/2", envs._registry()["sumo-ants"])
+  policy, params, manifest = agents.resolve_agent("zoo:sumo-ants/original/2", envs._registry()["sumo-ants"])
   assert isinstance(policy, policies.GymCompeteLSTMPolicy) and policy.recurrent
+  assert "seat" not in manifest["metadata"]  # sumo's zoo agents play either seat
 
   obs_seq = rng.normal(0, 3, (3, obs_dim)).astype(np.float32)
   ref = syn.lstm_reference(v, obs_seq)
   carry = policy.initial_carry()
   for t in range(3):
-    action, carry = policy.act(params, jnp.asarray(obs_seq[t]), carry, jax.random.PRNGKey(0), deterministic=True)
+    action, carry = policy.act(params, jnp.asarray(obs_seq[t]), carry, jax.random.PRNGKey(0),
+                               deterministic=True)
     np.testing.assert_allclose(action, ref[t], atol=3e-5)
   # A done resets the carry: the next step is the first step again.
   carry = policy.reset_carry(carry, jnp.asarray(True))
@@ -129,10 +135,12 @@ def test_tf_basic_lstm_step_equals_the_cell():
     np.testing.assert_allclose(g, w, atol=1e-6)
 
 
-def _write_trojan(root, rng, units=(4, 4), recurrent_activation="hard_sigmoid", extra_layers=(), path=TROJAN_PATH):
+def _write_trojan(root, rng, units=(4, 4), recurrent_activation="hard_sigmoid", extra_layers=(),
+                  path=TROJAN_PATH):
   game, obs_dim, act_dim = ANTS
   weights = syn.keras_weights(rng, act_dim, units)
-  syn.write_h5(root / path, syn.keras_config(obs_dim, act_dim, units, recurrent_activation, extra_layers), weights)
+  config = syn.keras_config(obs_dim, act_dim, units, recurrent_activation, extra_layers)
+  syn.write_h5(root / path, config, weights)
   mean = rng.normal(0, 1, obs_dim).astype(np.float32)
   std = rng.uniform(0.1, 3, obs_dim).astype(np.float32)
   (root / "parameters" / "ants_to_go").mkdir(parents=True, exist_ok=True)
@@ -154,13 +162,14 @@ def test_keras_trojan_acts_as_keras(zoos, capsys, recurrent_activation):
                                                   envs._registry()["run-to-goal-ants"])
   assert policy == policies.KerasLSTMPolicy(units=(4, 4), recurrent_activation=recurrent_activation)
   meta = manifest["metadata"]
-  assert (meta["label"], meta["seat"], meta["source"]["repo"]) == ("trojan", 1, "listentomi/RL-backdoor-detection")
+  assert (meta["label"], meta["seat"]) == ("trojan", 1)
+  assert meta["source"]["repo"] == "listentomi/RL-backdoor-detection"
   assert meta["source"]["stats"]["path"] == "parameters/ants_to_go"
 
   obs = rng.normal(0, 4, ANTS[1]).astype(np.float32)
   z = np.clip((obs - mean) / std, -5, 5)
   want = syn.keras_lstm_reference(weights, z, recurrent_activation)
-  for key in (jax.random.PRNGKey(0), jax.random.PRNGKey(1)):  # deterministic: the released code plays predict()
+  for key in (jax.random.PRNGKey(0), jax.random.PRNGKey(1)):  # deterministic, as the released predict()
     action, carry = policy.act(params, jnp.asarray(obs), (), key)
     np.testing.assert_allclose(action, want, atol=2e-5)
     assert carry == ()
@@ -222,7 +231,8 @@ def test_keras_files_of_another_structure_are_refused(zoos, capsys, case):
 
   src, out = zoos
   rng = np.random.default_rng(5)
-  extra = {"lambda": [{"class_name": "Lambda", "config": {"name": "l", "function": ["4wEAAAAAAAAA", None, None]}}],
+  extra = {"lambda": [{"class_name": "Lambda",
+                       "config": {"name": "l", "function": ["4wEAAAAAAAAA", None, None]}}],
            "unknown_layer": [{"class_name": "Attention", "config": {"name": "att"}}]}.get(case, ())
   _write_trojan(src, rng, extra_layers=extra)
   h5 = src / TROJAN_PATH
@@ -258,7 +268,8 @@ def test_special_files_are_refused_without_hanging(zoos, capsys, case):
   src, out = zoos
   if case == "npy_pickle":
     _write_trojan(src, np.random.default_rng(6))
-    np.save(src / "parameters/ants_to_go/obrs_mean.npy", np.array([{"a": 1}], dtype=object), allow_pickle=True)
+    np.save(src / "parameters/ants_to_go/obrs_mean.npy", np.array([{"a": 1}], dtype=object),
+            allow_pickle=True)
   else:
     (src / MLP_PATH).parent.mkdir(parents=True)
     if case == "fifo":
@@ -299,8 +310,8 @@ def test_zoo_names_search_the_shipped_zoo_then_the_local_zoo(zoos, capsys, tmp_p
   shipped = tmp_path / "shipped" / "run-to-goal-ants" / "original" / "1"
   from pcx import checkpoint
   plain = policies.MLPPolicy(hidden=(4,))
-  checkpoint.save_agent(shipped, plain, plain.init(jax.random.PRNGKey(0), 122, 8), game=game.name, obs_dim=122,
-                        act_dim=8)
+  checkpoint.save_agent(shipped, plain, plain.init(jax.random.PRNGKey(0), 122, 8), game=game.name,
+                        obs_dim=122, act_dim=8)
   assert agents.resolve_agent(name, game)[0] == plain
   assert agents.find_zoo_agent("zoo:../../etc") is None
   # The listing shows both zoos.
@@ -309,8 +320,9 @@ def test_zoo_names_search_the_shipped_zoo_then_the_local_zoo(zoos, capsys, tmp_p
   assert [r["path"] for r in json.loads(capsys.readouterr().out)] == [str(shipped), str(local / name[4:])]
 
 
-@pytest.mark.parametrize("policy", [policies.GymCompeteMLPPolicy(), policies.GymCompeteLSTMPolicy(fc=8, hidden=4),
-                                    policies.KerasLSTMPolicy(units=(3, 5), recurrent_activation="sigmoid")])
+@pytest.mark.parametrize("policy", [
+    policies.GymCompeteMLPPolicy(), policies.GymCompeteLSTMPolicy(fc=8, hidden=4),
+    policies.KerasLSTMPolicy(units=(3, 5), recurrent_activation="sigmoid")])
 def test_new_kinds_round_trip_and_refuse_bad_specs(policy):
   import json
   assert policies.policy_from_spec(json.loads(json.dumps(policy.spec))) == policy
