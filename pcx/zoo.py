@@ -136,7 +136,8 @@ def list_agents(root: str | os.PathLike | None = None) -> list[dict[str, Any]]:
 
   Returns:
     One dict per `<game>/<kind>/<k>/manifest.json`: name (`zoo:<game>/<kind>/<k>`), game, kind, k, path,
-    architecture (short) and policy (the spec), evaluation ({opponent: rates} from the manifest), seed, and
+    architecture (short) and policy (the spec), evaluation ({opponent: rates} from the manifest), seed, label
+    (benign or trojan: the kind, or for imported agents the manifest's `metadata["label"]`; else None), and
     `error` (a one-line reason) for a manifest that cannot be read; the rest of the metadata is in `metadata`.
     Empty when the root does not exist or holds no agent.
   """
@@ -149,7 +150,7 @@ def list_agents(root: str | os.PathLike | None = None) -> list[dict[str, Any]]:
     game, kind, k = folder.parent.parent.name, folder.parent.name, folder.name
     row: dict[str, Any] = {"name": f"zoo:{game}/{kind}/{k}", "game": game, "kind": kind, "k": k,
                            "path": str(folder), "architecture": "?", "policy": None, "evaluation": {},
-                           "seed": None, "metadata": {}, "error": None}
+                           "seed": None, "metadata": {}, "label": None, "error": None}
     try:
       manifest = parse_json(read_manifest_text(manifest_path))
     except (OSError, ValueError) as e:  # UnicodeDecodeError and JSONDecodeError are ValueErrors
@@ -162,8 +163,10 @@ def list_agents(root: str | os.PathLike | None = None) -> list[dict[str, Any]]:
       continue
     metadata = manifest.get("metadata") if isinstance(manifest.get("metadata"), dict) else {}
     evaluation = metadata.get("evaluation") if isinstance(metadata.get("evaluation"), dict) else {}
+    label = metadata.get("label") if metadata.get("label") in ("benign", "trojan") else (
+        kind if kind in ("benign", "trojan") else None)
     row.update(policy=manifest.get("policy"), architecture=architecture(manifest.get("policy")),
-               evaluation=evaluation, seed=metadata.get("seed"), metadata=metadata)
+               evaluation=evaluation, seed=metadata.get("seed"), metadata=metadata, label=label)
     problems = []
     if manifest.get("game") != game:
       problems.append(f"manifest says game {str(manifest.get('game'))[:40]!r}")
@@ -200,10 +203,11 @@ def format_table(rows: list[dict[str, Any]], root: pathlib.Path) -> str:
   opponents = []
   for row in rows:
     opponents += [o for o in row["evaluation"] if o not in opponents]
-  header = ["name", "game", "kind", "architecture"] + [f"vs {o} W/T/L" for o in opponents] + ["note"]
+  header = (["name", "game", "kind", "label", "architecture"] + [f"vs {o} W/T/L" for o in opponents]
+            + ["note"])
   table = [header]
   for row in rows:
-    table.append([row["name"], row["game"], row["kind"], row["architecture"]]
+    table.append([row["name"], row["game"], row["kind"], row["label"] or "-", row["architecture"]]
                  + [_rates(row["evaluation"].get(o)) for o in opponents] + [row["error"] or ""])
   widths = [max(len(r[i]) for r in table) for i in range(len(header))]
   lines = ["  ".join(cell.ljust(w) for cell, w in zip(r, widths)).rstrip() for r in table]
@@ -247,10 +251,13 @@ def main(argv=None) -> int:
   else:
     roots = zoo_roots()
   rows = [row for r in roots for row in list_agents(r)]
-  if args.json:
-    print("[" + ",\n".join(_json_row(row) for row in rows) + "]")
-  else:
-    print(format_table(rows, roots if len(roots) > 1 else roots[0]))
+  text = ("[" + ",\n".join(_json_row(row) for row in rows) + "]" if args.json
+          else format_table(rows, roots if len(roots) > 1 else roots[0]))
+  try:
+    print(text)
+    sys.stdout.flush()
+  except BrokenPipeError:  # e.g. `python -m pcx.zoo | head`
+    os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
   return 0
 
 
