@@ -675,7 +675,14 @@ def main(argv=None) -> int:
     if not found:
       return fail(PROG, f"no published agent files under {args.source!r} (expected a checkout of "
                         f"{ORIGINAL_REPO} or {BACKDOORL_REPO}, or a folder within one)")
-    converted = [convert(s, file, root) for s, file, root in found]
+    converted = []
+    for s, file, root in found:
+      try:
+        converted.append(convert(s, file, root))
+      except ZooImportError:
+        raise
+      except Exception as e:  # noqa: BLE001  (anything else a hostile file provokes is still one line)
+        raise ZooImportError(f"{file}: cannot be imported ({_one_line(e)})") from None
   except ZooImportError as e:
     return fail(PROG, f"{e} (nothing written)")
   seen = {}
