@@ -16,9 +16,9 @@ Trojans).
 
 Every file is untrusted input. A `.pkl` is read by an opcode check (only numpy's array reconstruction, by
 `pickletools.genops`, nothing executed) and then a restricted unpickler whose only globals are
-argument-checking wrappers of `numpy.core.multiarray._reconstruct`, `numpy.ndarray` and `numpy.dtype`. An
-`.h5` is read with h5py as arrays plus its JSON model config: never Keras, only LSTM and Dense layers (a Lambda or any other
-layer class is refused), only hard links, no external or virtual datasets. `.npy` statistics are read with
+argument-checking wrappers of `numpy.core.multiarray._reconstruct`, `numpy.ndarray` and `numpy.dtype`.
+An `.h5` is read with h5py as arrays plus its JSON model config: never Keras, only LSTM and Dense layers (a
+Lambda or any other layer class is refused), only hard links, no external or virtual datasets. `.npy` statistics are read with
 `allow_pickle=False`. Every read is bounded and only of regular files (no FIFO, no device). A known file of
 another structure is refused with one line and exit code 2, and then nothing is written: every file is
 converted and checked in memory first, then the agents are written.
@@ -194,8 +194,8 @@ _PICKLE_OPCODES = frozenset({
 """The opcodes numpy's protocol-3 pickle of one array uses; any other (INST, OBJ, EXT, STACK_GLOBAL, ...)
 is refused before unpickling."""
 _PICKLE_GLOBALS = frozenset({
-    ("numpy.core.multiarray", "_reconstruct"), ("numpy._core.multiarray", "_reconstruct"), ("numpy", "ndarray"),
-    ("numpy", "dtype")})
+    ("numpy.core.multiarray", "_reconstruct"), ("numpy._core.multiarray", "_reconstruct"),
+    ("numpy", "ndarray"), ("numpy", "dtype")})
 
 
 class _NdarrayToken:

@@ -41,8 +41,9 @@ def test_lists_a_saved_agent(tmp_path, monkeypatch, capsys):
   rows = zoo.list_agents(tmp_path)
   assert len(rows) == 1
   row = rows[0]
-  assert (row["name"], row["game"], row["kind"], row["architecture"], row["seed"], row["error"], row["label"]) == (
-      "zoo:point_race/benign/0", "point_race", "benign", "mlp 4", 7, None, "benign")
+  assert (row["name"], row["game"], row["kind"], row["architecture"], row["seed"], row["error"]) == (
+      "zoo:point_race/benign/0", "point_race", "benign", "mlp 4", 7, None)
+  assert row["label"] == "benign"
   assert row["evaluation"]["still"]["win_rate"] == 0.5
 
   monkeypatch.setenv("PCX_ZOO", str(tmp_path))
