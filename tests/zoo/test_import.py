@@ -301,6 +301,7 @@ def test_zoo_names_search_the_shipped_zoo_then_the_local_zoo(zoos, capsys, tmp_p
   rng = np.random.default_rng(7)
   syn.write_pickle(src / MLP_PATH, syn.flat(syn.gym_compete_mlp_vars(rng, 122, 8)))
   assert zoo.main(["import", str(src)]) == 0  # no --out: the local zoo ($PCX_LOCAL_ZOO here)
+  assert f"imported 1 agent into {local}" in capsys.readouterr().out
   assert _agents_under(local) == ["run-to-goal-ants/original/1"]
   game = envs._registry()["run-to-goal-ants"]
   name = "zoo:run-to-goal-ants/original/1"
