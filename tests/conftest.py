@@ -1,4 +1,9 @@
-"""Tests run on the CPU with a persistent compilation cache (MJX programs take tens of seconds to compile)."""
+"""Tests run on the CPU with a persistent compilation cache (MJX programs take tens of seconds to compile).
+
+Under pytest-xdist (`-n 2`, as CI runs it) each worker is pinned to a core of its own, before pcx or jax is
+imported (the controller passes its own affinity on to the workers; pcx's pin would otherwise put both on
+one core). Subprocesses a test starts inherit its worker's core and its compilation cache.
+"""
 
 import os
 import pathlib
@@ -7,11 +12,26 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")
 os.environ.setdefault("MUJOCO_GL", "osmesa")
 os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
 
-from pcx import _runtime
 
-_runtime.pin_cpu_if_needed()  # XLA CPU + LAPACK can deadlock on a multi-threaded pool (pcx/_runtime.py)
+def _pin_xdist_worker() -> None:
+  """Worker gwN of an xdist run takes core N mod the CPU count (if this process may run there)."""
+  worker = os.environ.get("PYTEST_XDIST_WORKER", "")
+  if not worker.startswith("gw") or not worker[2:].isdigit() or not hasattr(os, "sched_setaffinity"):
+    return
+  cores = sorted(range(os.cpu_count() or 1))
+  try:
+    os.sched_setaffinity(0, {cores[int(worker[2:]) % len(cores)]})
+  except OSError:  # a core outside this process's cpuset: keep what pcx's pin chooses
+    pass
 
-import jax
+
+_pin_xdist_worker()
+
+from pcx import _runtime  # noqa: E402
+
+_runtime.pin_cpu_if_needed()  # done by `import pcx` already; XLA CPU + LAPACK can deadlock (pcx/_runtime.py)
+
+import jax  # noqa: E402
 
 _CACHE = pathlib.Path(os.environ.get("PCX_JAX_CACHE", pathlib.Path(__file__).parent.parent / ".jax_cache"))
 # Commands' main() called in-process (and their subprocesses) use the same cache (pcx._runtime.setup).
