@@ -1,10 +1,18 @@
-"""Process setup for the commands: a persistent compilation cache, and a CPU workaround.
+"""Process setup: a persistent compilation cache, and a CPU workaround that `import pcx` applies by itself.
 
-On CPU-only machines, XLA's CPU runtime can deadlock when a vmapped MJX step calls LAPACK (the Newton
-solver's and the mass matrix's Cholesky) re-entrantly on its intra-op thread pool: every pool thread ends up
-waiting for work queued behind it (seen here with jaxlib 0.10.2 on 2 cores: runs stalled with all threads
-asleep). A pool of one thread cannot deadlock, so on a machine without a GPU plugin the process is pinned to
-one core before JAX creates its CPU client. Set PCX_CPU_PIN=0 to keep all cores.
+The deadlock: jaxlib before 0.11 runs a batched LAPACK call (`lapack_spotrf_ffi`, the Cholesky of MJX's
+Newton solver and of the mass matrix under `vmap`) through `jax::ParallelBatchMap`, which schedules chunks
+of the batch on XLA's intra-op thread pool and then blocks (`BlockingCounter::Wait`) until they are done.
+Called from a thread of that same pool, with the other pool threads blocked the same way or busy, the chunks
+are queued behind the waiting threads and never run: the process sleeps with every thread asleep (seen here
+with jaxlib 0.10.2 on 2 cores). jaxlib 0.11 builds without that fan-out (the batch runs inline on the
+calling thread: `jax::ParallelBatchMap` is not in its `_lapack.so`), so there is nothing to work around.
+
+A pool of one thread cannot deadlock, and XLA sizes its pool from the CPU affinity when the CPU client is
+created; so with jaxlib < 0.11 on a machine without a GPU plugin, the process is pinned to one core before
+JAX creates its client. `import pcx` does that (the README's Python API is as safe as the commands), and the
+commands call `setup()` again. PCX_CPU_PIN=0 never pins (at your own risk on jaxlib < 0.11); PCX_CPU_PIN=1
+always pins; unset pins only where the deadlock exists.
 """
 
 from __future__ import annotations
@@ -12,6 +20,11 @@ from __future__ import annotations
 import importlib.util
 import os
 import pathlib
+import sys
+import warnings
+
+FIXED_JAXLIB = (0, 11)
+"""The first jaxlib whose LAPACK kernels run a batch inline (no `ParallelBatchMap`): no pin needed."""
 
 
 def _has_gpu_plugin() -> bool:
@@ -19,12 +32,53 @@ def _has_gpu_plugin() -> bool:
              for name in ("jax_cuda12_plugin", "jax_cuda13_plugin", "jax_rocm60_plugin"))
 
 
+def jaxlib_version() -> tuple[int, ...] | None:
+  """The installed jaxlib's (major, minor, ...) from its package metadata (jax is not imported), or None."""
+  from importlib import metadata
+  try:
+    text = metadata.version("jaxlib")
+  except metadata.PackageNotFoundError:
+    return None
+  parts = []
+  for piece in text.split("."):
+    digits = "".join(c for c in piece if c.isdigit()) if piece[:1].isdigit() else ""
+    if not digits:
+      break
+    parts.append(int(digits))
+  return tuple(parts) or None
+
+
+def needs_pin() -> bool:
+  """Whether this process should run XLA's CPU pool on one core (see the module's docstring)."""
+  setting = os.environ.get("PCX_CPU_PIN", "")
+  if setting == "0" or not hasattr(os, "sched_setaffinity"):
+    return False
+  if setting == "1":
+    return True
+  if _has_gpu_plugin():
+    return False
+  version = jaxlib_version()
+  return version is None or version < FIXED_JAXLIB
+
+
+def _cpu_client_exists() -> bool:
+  bridge = sys.modules.get("jax._src.xla_bridge")
+  return bool(getattr(bridge, "_backends", None))
+
+
 def pin_cpu_if_needed() -> bool:
-  """Pin this process (and its children) to one core on a CPU-only machine; True if it did."""
-  if os.environ.get("PCX_CPU_PIN", "1") == "0" or _has_gpu_plugin() or not hasattr(os, "sched_setaffinity"):
+  """Pin this process (and its children) to one core where `needs_pin()`; True if it is pinned now."""
+  if not needs_pin():
     return False
   cores = sorted(os.sched_getaffinity(0))
-  if len(cores) > 1:  # spread concurrent pcx processes over the cores (children inherit the parent's core)
+  if len(cores) > 1:
+    if _cpu_client_exists():
+      warnings.warn("pcx: JAX's CPU client was created before pcx could pin the process to one core; with "
+                    "jaxlib < 0.11 a vmapped MJX step can deadlock on several cores. Import pcx before "
+                    "running anything with JAX, or set PCX_CPU_PIN=0 to silence this.", RuntimeWarning,
+                    stacklevel=3)
+      return False
+    # Spread concurrent pcx processes over the cores (children inherit the parent's core).
     os.sched_setaffinity(0, {cores[os.getpid() % len(cores)]})
   return True
 
