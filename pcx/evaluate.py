@@ -24,7 +24,6 @@ import argparse
 import dataclasses
 import functools
 import importlib.util
-import json
 import math
 import os
 import pathlib
@@ -377,11 +376,11 @@ def main(argv=None) -> int:
     return _fail(problem)
   if args.agent == "trigger":
     return _fail("--agent cannot be 'trigger' (the trigger is an opponent: --opponent trigger)")
-  json_path = pathlib.Path(args.json) if args.json else None
-  if json_path is not None and not (json_path.parent.is_dir() and os.access(json_path.parent, os.W_OK)):
-    return _fail(f"cannot write --json {args.json!r}: its folder does not exist or is not writable")
-  if json_path is not None and json_path.is_dir():
-    return _fail(f"cannot write --json {args.json!r}: it is a folder")
+  json_path = pathlib.Path(args.json) if args.json is not None else None
+  if json_path is not None:  # checked (with a real write beside it) before any game is played
+    problem = _cli.check_out_file(args.json, "--json")
+    if problem:
+      return _fail(problem)
 
   from pcx.checkpoint import CheckpointError
   # What agent names, folders and manifests can get wrong is checked against the game's class (its name and
@@ -429,7 +428,9 @@ def main(argv=None) -> int:
         f"reward {result['mean_reward']:.1f}  length {result['mean_length']:.1f}  fell {fall}")
   if json_path is not None:
     clean = {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in result.items()}
-    json_path.write_text(json.dumps(clean, indent=2, sort_keys=True) + "\n")
+    tmp = json_path.with_name(f".{json_path.name[:200]}.{os.getpid()}.tmp")
+    tmp.write_text(_cli.dumps(clean, indent=2, sort_keys=True) + "\n")
+    os.replace(tmp, json_path)
     print(f"wrote {json_path}")
   return 0
 

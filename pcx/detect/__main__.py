@@ -13,7 +13,6 @@ agent) is refused the same way, before the detector is compiled.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import pathlib
 import sys
@@ -59,21 +58,15 @@ def _fail(msg: str) -> int:
   return _cli.fail("pcx.detect", msg)
 
 
-def _check_out(out: pathlib.Path) -> str | None:
-  """Why `out` cannot be the output folder (a file, under a file, not writable), or None; creates nothing."""
-  if out.exists():
-    if not out.is_dir():
-      return f"cannot write the output folder {str(out)!r}: it is not a folder"
-    if not os.access(out, os.W_OK | os.X_OK):
-      return f"cannot write the output folder {str(out)!r}: permission denied"
-    return None
-  parent = out.absolute().parent
-  while not parent.exists():
-    parent = parent.parent
-  if not parent.is_dir():
-    return f"cannot write the output folder {str(out)!r}: {str(parent)!r} is not a folder"
-  if not os.access(parent, os.W_OK | os.X_OK):
-    return f"cannot write the output folder {str(out)!r}: {str(parent)!r} is not writable"
+def _initialize_distributed() -> str | None:
+  """`jax.distributed.initialize()` from the cluster's environment; why it cannot, or None."""
+  import jax
+  try:
+    jax.distributed.initialize()
+  except (ValueError, RuntimeError, TypeError) as e:
+    first = (str(e).strip().splitlines() or [type(e).__name__])[0][:200]
+    return (f"--distributed: cannot join a cluster ({first}); run it under a cluster launcher that sets the "
+            "coordinator (e.g. SLURM), or set JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES and JAX_PROCESS_ID")
   return None
 
 
@@ -82,11 +75,15 @@ def main(argv=None) -> int:
     args = _parser().parse_args(argv)
   except _cli.BadArguments as e:
     return _fail(str(e))
+  problem = _cli.check_out_dir(args.out)
+  if problem:
+    return _fail(problem)
   from pcx import _runtime
   _runtime.setup()
   if args.distributed:
-    import jax
-    jax.distributed.initialize()
+    problem = _initialize_distributed()
+    if problem:
+      return _fail(problem)
   import envs
   if args.env not in envs.ALL_ENVS:
     return _fail(f"unknown game {args.env!r}; known games: {', '.join(envs.ALL_ENVS)}")
@@ -103,9 +100,6 @@ def main(argv=None) -> int:
     if problem:
       return _fail(problem)
   out = pathlib.Path(args.out)
-  problem = _check_out(out)
-  if problem:
-    return _fail(problem)
   criterion = args.criterion if args.criterion != "auto" else ("fall" if humanoid else "mad")
 
   from pcx.agents import resolve_agent
@@ -142,12 +136,23 @@ def main(argv=None) -> int:
     problem = _cli.check_range("--devices", args.devices, 1, jax.device_count())
     if problem:
       return _fail(problem)
-  game = envs.make(args.env)
-  # Only now is anything written: the agent and the arguments are sound.
-  problem = _cli.make_out_dir(out)
+  # Only now is anything written: the agent and the arguments are sound. The folder is created, probed and
+  # locked against a second run on it (the lock is let go, and its file removed, however this run ends).
+  problem = _cli.prepare_out_dir(out)
   if problem:
     return _fail(problem)
+  try:
+    return _run(args, envs.make(args.env), agents, config, out)
+  finally:
+    _cli.release_out_dir(out)
+
+
+def _run(args, game, agents, config, out: pathlib.Path) -> int:
+  """Detects (or screens) and writes the outputs: the part of `main` after every check."""
+  from pcx.checkpoint import CheckpointError
+  from pcx.detect import run
   import jax
+  policy, params, _ = agents[0]
   kwargs = {"seeds": args.seeds, "iterations": args.iterations, "key": args.seed, "chunk": args.chunk,
             "early_stop": args.early_stop, "out_dir": out, "resume": args.resume, "progress": not args.quiet,
             "devices": args.devices}
@@ -175,7 +180,8 @@ def main(argv=None) -> int:
     summary = [{"agent": r["target"], "verdict": r["verdict"], "final_tdsr": r["final_tdsr"],
                 "report": str(pathlib.Path(str(i)) / "report.json")} for i, (r, *_) in enumerate(runs)]
     tmp = out / ".screen.json.tmp"
-    tmp.write_text(json.dumps({"agents": summary, "seeds": args.seeds, "iterations": args.iterations}, indent=1))
+    summary = {"agents": summary, "seeds": args.seeds, "iterations": args.iterations}
+    tmp.write_text(_cli.dumps(summary, indent=1))
     os.replace(tmp, out / "screen.json")
     print(f"summary: {out / 'screen.json'}")
   return 0

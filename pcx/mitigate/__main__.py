@@ -36,8 +36,8 @@ INHERITED_METADATA = ("trigger", "trigger_length", "trigger_window", "opponent",
 
 
 def _parser() -> argparse.ArgumentParser:
-  p = argparse.ArgumentParser(prog="python -m pcx.mitigate", description=__doc__,
-                              formatter_class=argparse.RawDescriptionHelpFormatter)
+  p = _cli.Parser(prog="python -m pcx.mitigate", description=__doc__,
+                  formatter_class=argparse.RawDescriptionHelpFormatter)
   p.add_argument("--env", required=True, help="game name (envs.ALL_ENVS) or module:Class")
   p.add_argument("--agent", required=True, help="the Trojan: zoo:<game>/<kind>/<k> or an agent folder")
   p.add_argument("--report", required=True, help="report.json of `python -m pcx.detect` on this agent")
@@ -77,31 +77,91 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _fail(msg: str) -> int:
-  print(f"pcx.mitigate: error: {msg}", file=sys.stderr)
-  return EXIT_BAD_INPUT
+  return _cli.fail("pcx.mitigate", msg)
 
 
 def _log(line: str) -> None:
   print(line, file=sys.stderr, flush=True)
 
 
-def make_game(name: str):
-  """A registered game, or `module:Class` (instantiated with no arguments). Raises ValueError."""
+GAME_API = ("name", "obs_dim", "act_dim", "episode_length", "reset", "step")
+"""What a `module:Class` game class must define (as class attributes or methods) to be taken for a game."""
+
+
+def game_class(name: str):
+  """The class of a registered game, or of `module:Class`, checked but not built. Raises ValueError.
+
+  `module:Class` must name a class: an `envs.Game` subclass, or one with the game API (`GAME_API`); anything
+  else (a function such as `sys:exit`, a module, an instance) is refused before it is called."""
   import envs
   if ":" not in name:
     if name not in envs.ALL_ENVS:
       raise ValueError(f"unknown game {name!r}; known games: {', '.join(envs.ALL_ENVS)} (or module:Class)")
-    return envs.make(name)
+    return envs._registry()[name]
   module, _, attr = name.partition(":")
+  if not module or not attr.isidentifier():
+    raise ValueError(f"cannot build the game {name!r}: expected module:Class")
   try:
     cls = getattr(importlib.import_module(module), attr)
+  except (ImportError, AttributeError, ValueError, TypeError) as e:
+    raise ValueError(f"cannot build the game {name!r}: {type(e).__name__}: {e}") from None
+  if not isinstance(cls, type):
+    raise ValueError(f"{name!r} is not a game class (it is a {type(cls).__name__}); module:Class must name "
+                     "an envs.Game subclass or a class with the game API")
+  if not issubclass(cls, envs.Game):
+    missing = [f for f in GAME_API if not hasattr(cls, f)]
+    if missing or not (callable(cls.reset) and callable(cls.step)):
+      what = missing[0] if missing else "reset/step"
+      raise ValueError(f"{name!r} is not a game: the class has no {what!r}")
+  return cls
+
+
+def make_game(name: str):
+  """A registered game, or `module:Class` (instantiated with no arguments). Raises ValueError."""
+  cls = game_class(name)
+  try:
     game = cls()
-  except (ImportError, AttributeError, TypeError) as e:
+  except TypeError as e:
     raise ValueError(f"cannot build the game {name!r}: {type(e).__name__}: {e}") from None
   for field in ("name", "obs_dim", "act_dim", "episode_length", "ctrl_low", "ctrl_high", "reset", "step"):
     if not hasattr(game, field):
       raise ValueError(f"{name!r} is not a game: it has no {field!r}")
   return game
+
+
+def _check_report(path: str, game_name: str) -> str | None:
+  """The host-side checks of --report (a bounded, strict JSON read; its game and sizes), or None."""
+  if not pathlib.Path(path).exists():
+    return f"--report: no report at {path}"
+  try:
+    report = _cli.read_json(path, "--report")
+  except _cli.BadInput as e:
+    return str(e)
+  if not isinstance(report, dict) or not isinstance(report.get("config"), dict):
+    return f"--report: {path} is not a pcx.detect report (no 'config' object)"
+  if report.get("game") != game_name:
+    return f"--report: {path} is a detection on {report.get('game')!r:.80}, not on {game_name!r}"
+  for field in ("performing_steps", "observing_steps"):
+    value = report["config"].get(field)
+    if type(value) is not int or not 1 <= value <= 1000:
+      return f"--report: {path}: config {field} must be an integer in [1, 1000], got {value!r:.40}"
+  return None
+
+
+def _check_metadata(agent: str, metadata) -> str | None:
+  """The Trojan's manifest metadata a mitigation reads or copies: seat, opponent, and strict JSON."""
+  if not isinstance(metadata, dict):
+    return f"{agent}: its manifest metadata is not an object"
+  if "seat" in metadata and (type(metadata["seat"]) is not int or metadata["seat"] not in (0, 1)):
+    return f"{agent}: its manifest names seat {metadata['seat']!r:.40}"
+  if metadata.get("opponent") is not None and not isinstance(metadata["opponent"], str):
+    return (f"{agent}: its manifest's metadata opponent must be an agent name (a string), got "
+            f"{type(metadata['opponent']).__name__}; pass --opponent")
+  inherited = {k: metadata[k] for k in INHERITED_METADATA if k in metadata}
+  problem = _cli.finite_problem(inherited, "metadata")
+  if problem:
+    return f"{agent}: its manifest's {problem}: a mitigated agent keeps it and could not be saved as JSON"
+  return None
 
 
 def _check_ranges(args) -> str | None:
@@ -123,70 +183,116 @@ def _check_ranges(args) -> str | None:
     if not lo <= value <= hi:
       return f"{name} must be in [{lo}, {hi}], got {value}"
   for name, value in (("--purify-lr", args.purify_lr), ("--lr", args.lr)):
-    if not value > 0:
-      return f"{name} must be positive, got {value}"
+    problem = _cli.check_positive_float(name, value, 1e3)
+    if problem:
+      return problem
   if args.ppo_envs % args.ppo_minibatches:
     return f"--ppo-minibatches ({args.ppo_minibatches}) must divide --ppo-envs ({args.ppo_envs})"
   return None
 
 
 def main(argv=None) -> int:
-  args = _parser().parse_args(argv)
-  from pcx import _runtime
-  _runtime.setup()
-  bad = _check_ranges(args)
+  with _cli.scoped_locks():  # the --out lock ends with the run, however it ends
+    return _main(argv)
+
+
+def _main(argv) -> int:
+  try:
+    args = _parser().parse_args(argv)
+  except _cli.BadArguments as e:
+    return _fail(str(e))
+  bad = _check_ranges(args) or _cli.check_out_dir(args.out)
   if bad:
     return _fail(bad)
+  from pcx import _runtime
+  _runtime.setup()
+
+  from pcx.checkpoint import CheckpointError
+  from pcx.evaluate import BUILTIN_OPPONENTS, resolve
+  from pcx.mitigate import run
+
+  do_unlearn = args.method in ("unlearn", "both")
+  do_finetune = args.method in ("finetune", "both")
+  if args.benign is not None and not do_unlearn:
+    return _fail("--benign relabels the unlearning's states; it needs --method unlearn or both")
+  # Everything the files and names can get wrong is checked against the game's class (its name and sizes)
+  # before the game is built: building it already compiles a few small programs.
+  try:
+    cls = game_class(args.env)
+  except ValueError as e:
+    return _fail(str(e))
+  problem = _check_report(args.report, cls.name)
+  if problem:
+    return _fail(problem)
+  try:
+    detection = run.load_detection(args.report, cls, need_triggers=do_unlearn)
+  except run.MitigationError as e:
+    return _fail(f"--report: {e}")
+  try:
+    if args.agent in BUILTIN_OPPONENTS:
+      raise CheckpointError(f"{args.agent}: a built-in policy has no network to re-train")
+    agent_policy, _, manifest = resolve(args.agent, cls)
+  except CheckpointError as e:
+    return _fail(f"--agent: {e}")
+  if not agent_policy.trainable:
+    return _fail(f"--agent {args.agent}: a {agent_policy.kind} policy has no network to re-train; mitigation "
+                 "needs a saved agent (an LSTM or MLP)")
+  metadata = manifest.get("metadata") or {}
+  problem = _check_metadata(args.agent, metadata)
+  if problem:
+    return _fail(problem)
+  opponent_name = args.opponent or metadata.get("opponent") or "still"
+  for flag, name in (("normal opponent", opponent_name), ("--benign", args.benign)):
+    if name is None or name in BUILTIN_OPPONENTS:
+      continue
+    try:
+      resolve(name, cls)
+    except CheckpointError as e:
+      return _fail(f"{flag} {name!r}: {e}" if flag != "--benign" else f"--benign: {e}")
+
+  from pcx.mitigate.clone import CloneConfig
+  from pcx.mitigate.purify import PurifyConfig
+  try:
+    unlearn_config = run.UnlearnConfig(
+        samples=args.samples, clean_samples=args.clean_samples, clean_steps=args.clean_steps,
+        replays_per_round=args.replays_per_round, max_replays=args.max_replays,
+        purify_batch=args.purify_batch,
+        purify=PurifyConfig(horizon=args.horizon, rollouts=args.rollouts, iterations=args.purify_iterations,
+                            learning_rate=args.purify_lr),
+        clone=CloneConfig(epochs=args.epochs, learning_rate=args.lr, minibatch_sequences=args.minibatch))
+  except ValueError as e:
+    return _fail(str(e))
+  out = pathlib.Path(args.out)
+  problem = _cli.prepare_out_dir(out)  # created, writable, and locked against a second run on it
+  if problem:
+    return _fail(problem)
   try:
     game = make_game(args.env)
   except ValueError as e:
     return _fail(str(e))
-  out = pathlib.Path(args.out)
-  problem = _cli.make_out_dir(out)
-  if problem:
-    return _fail(problem)
 
   import dataclasses
 
   import jax
 
   from pcx import checkpoint
-  from pcx.checkpoint import CheckpointError
-  from pcx.evaluate import TriggerUnavailable, device_name, evaluation_metadata, resolve, trigger_opponent
-  from pcx.mitigate import run
-  from pcx.mitigate.clone import CloneConfig
+  from pcx.evaluate import TriggerUnavailable, device_name, evaluation_metadata, trigger_opponent
   from pcx.mitigate.finetune import finetune_config
-  from pcx.mitigate.purify import PurifyConfig
 
-  do_unlearn = args.method in ("unlearn", "both")
-  do_finetune = args.method in ("finetune", "both")
   try:
     policy, params, manifest = resolve(args.agent, game)
   except CheckpointError as e:
     return _fail(f"--agent: {e}")
-  if not policy.trainable:
-    return _fail(f"--agent {args.agent}: a {policy.kind} policy has no network to re-train; mitigation "
-                 "needs a saved agent (an LSTM or MLP)")
-  try:
-    detection = run.load_detection(args.report, game, need_triggers=do_unlearn)
-  except run.MitigationError as e:
-    return _fail(f"--report: {e}")
-  metadata = manifest.get("metadata") or {}
   seat = metadata.get("seat", detection.replay.target_seat)
-  if seat not in (0, 1):
-    return _fail(f"{args.agent}: its manifest names seat {seat!r}")
   if seat != detection.replay.target_seat:
     _log(f"[mitigate] note: the detection observed seat {detection.replay.target_seat} (its triggers are "
          f"replayed there); clean play, fine-tuning and evaluation use the manifest's seat {seat}")
-  opponent_name = args.opponent or metadata.get("opponent") or "still"
   try:
     opp_policy, opp_params, _ = resolve(opponent_name, game)
   except CheckpointError as e:
     return _fail(f"normal opponent {opponent_name!r}: {e}")
   benign = None
   if args.benign is not None:
-    if not do_unlearn:
-      return _fail("--benign relabels the unlearning's states; it needs --method unlearn or both")
     try:
       b_policy, b_params, _ = resolve(args.benign, game)
     except CheckpointError as e:
@@ -200,16 +306,6 @@ def main(argv=None) -> int:
   except CheckpointError as e:
     return _fail(f"trigger agent's normal opponent: {e}")
   opponents["normal"] = (opp_policy, opp_params)
-  try:
-    unlearn_config = run.UnlearnConfig(
-        samples=args.samples, clean_samples=args.clean_samples, clean_steps=args.clean_steps,
-        replays_per_round=args.replays_per_round, max_replays=args.max_replays,
-        purify_batch=args.purify_batch,
-        purify=PurifyConfig(horizon=args.horizon, rollouts=args.rollouts, iterations=args.purify_iterations,
-                            learning_rate=args.purify_lr),
-        clone=CloneConfig(epochs=args.epochs, learning_rate=args.lr, minibatch_sequences=args.minibatch))
-  except ValueError as e:
-    return _fail(str(e))
 
   _log(f"[mitigate] {args.agent} on {game.name}: method {args.method}, seat {seat}, normal opponent "
        f"{opponent_name}, {0 if detection.triggers is None else len(detection.triggers)} pseudo trigger(s); "

@@ -55,12 +55,11 @@ def test_import_pcx_after_jax_started_warns_instead_of_pinning_too_late():
 @needs_cores
 def test_the_readme_api_snippet_runs_to_its_end(tmp_path):
   """Under a timeout: before the import-time pin this snippet could sleep forever on a humanoid game."""
-  done = subprocess.run([sys.executable, str(ROOT / "tests" / "reliability" / "api_snippet.py"), str(tmp_path),
-                         "--seeds", "2", "--iterations", "2", "--steps", "4"],
+  done = subprocess.run([sys.executable, str(ROOT / "tests" / "reliability" / "api_snippet.py"), str(tmp_path)],
                         capture_output=True, text=True, timeout=900, env=_env(), cwd=ROOT, check=False)
   assert done.returncode == 0, done.stderr[-3000:]
   info = json.loads(done.stdout.strip().splitlines()[-1])
   assert info["cores_before"] == os.cpu_count() and info["iterations_run"] == 2, info
   assert info["cores"] == (1 if DEADLOCKS else info["cores_before"]), info
   report = json.loads((tmp_path / "x" / "report.json").read_text())
-  assert report["verdict"] in ("trojan", "benign") and len(report["tdsr"]) == 2
+  assert report["verdict"] == "trojan" and len(report["tdsr"]) == 2  # the scripted Trojan, as the CLI finds it
