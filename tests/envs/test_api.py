@@ -18,7 +18,13 @@ SIZES = {
 BATCH = 4
 
 
-@pytest.fixture(scope="module", params=envs.ALL_ENVS)
+HUMANOID_GAMES = ("run-to-goal-humans", "you-shall-not-pass-humans", "sumo-humans")
+"""Slow here (each a 2-7 min batched compile on the CPU); tests/envs/test_humanoid_games.py covers their API in
+the default run (shapes, pytree stability, finite physics) and the ant games cover the batching."""
+
+
+@pytest.fixture(scope="module", params=[pytest.param(name, marks=pytest.mark.slow) if name in HUMANOID_GAMES
+                                        else name for name in envs.ALL_ENVS])
 def game_fns(request):
   game = envs.make(request.param)
   chex.clear_trace_counter()  # the counter is keyed by function; these are new for each game
