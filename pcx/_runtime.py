@@ -84,12 +84,15 @@ def pin_cpu_if_needed() -> bool:
 
 
 def enable_compilation_cache() -> str:
-  """Use $JAX_COMPILATION_CACHE_DIR, else ~/.cache/pcx/jax; returns the folder."""
+  """Use $JAX_COMPILATION_CACHE_DIR, else ~/.cache/pcx/jax; returns the folder. Programs that compile in 1 s
+  or more are kept, unless $JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS says otherwise (the tests set 0, so
+  that the commands they start share every program through the cache)."""
   import jax
 
   path = os.environ.get("JAX_COMPILATION_CACHE_DIR") or str(pathlib.Path.home() / ".cache" / "pcx" / "jax")
   jax.config.update("jax_compilation_cache_dir", path)
-  jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+  if "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS" not in os.environ:
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
   return path
 
 

@@ -34,8 +34,11 @@ _runtime.pin_cpu_if_needed()  # done by `import pcx` already; XLA CPU + LAPACK c
 import jax  # noqa: E402
 
 _CACHE = pathlib.Path(os.environ.get("PCX_JAX_CACHE", pathlib.Path(__file__).parent.parent / ".jax_cache"))
-# Commands' main() called in-process (and their subprocesses) use the same cache (pcx._runtime.setup).
+# Commands' main() called in-process (and their subprocesses) use the same cache, every program kept
+# (pcx._runtime.setup reads both variables).
 os.environ["JAX_COMPILATION_CACHE_DIR"] = str(_CACHE)
+os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
+os.environ["JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES"] = "0"
 jax.config.update("jax_compilation_cache_dir", str(_CACHE))
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
