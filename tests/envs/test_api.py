@@ -18,12 +18,14 @@ SIZES = {
 BATCH = 4
 
 
-HUMANOID_GAMES = ("run-to-goal-humans", "you-shall-not-pass-humans", "sumo-humans")
-"""Slow here (each a 2-7 min batched compile on the CPU); tests/envs/test_humanoid_games.py covers their API in
-the default run (shapes, pytree stability, finite physics) and the ant games cover the batching."""
+SLOW_HERE = ("sumo-ants", "run-to-goal-humans", "you-shall-not-pass-humans", "sumo-humans")
+"""Slow here (each a batched compile of 2-7 min on the CPU, besides the unbatched one the game's own test file
+compiles): tests/envs/test_ant_games.py and test_humanoid_games.py cover their rules and finite physics in the
+default run (the humanoids' file also their shapes and pytree stability), and run-to-goal-ants covers the
+batching, the start randomisation and a step fed its own output."""
 
 
-@pytest.fixture(scope="module", params=[pytest.param(name, marks=pytest.mark.slow) if name in HUMANOID_GAMES
+@pytest.fixture(scope="module", params=[pytest.param(name, marks=pytest.mark.slow) if name in SLOW_HERE
                                         else name for name in envs.ALL_ENVS])
 def game_fns(request):
   game = envs.make(request.param)
