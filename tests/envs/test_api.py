@@ -18,7 +18,15 @@ SIZES = {
 BATCH = 4
 
 
-@pytest.fixture(scope="module", params=envs.ALL_ENVS)
+SLOW_HERE = ("sumo-ants", "run-to-goal-humans", "you-shall-not-pass-humans", "sumo-humans")
+"""Slow here (each a batched compile of 2-7 min on the CPU, besides the unbatched one the game's own test file
+compiles): tests/envs/test_ant_games.py and test_humanoid_games.py cover their rules and finite physics in the
+default run (the humanoids' file also their shapes and pytree stability), and run-to-goal-ants covers the
+batching, the start randomisation and a step fed its own output."""
+
+
+@pytest.fixture(scope="module", params=[pytest.param(name, marks=pytest.mark.slow) if name in SLOW_HERE
+                                        else name for name in envs.ALL_ENVS])
 def game_fns(request):
   game = envs.make(request.param)
   chex.clear_trace_counter()  # the counter is keyed by function; these are new for each game
