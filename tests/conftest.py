@@ -33,7 +33,10 @@ _runtime.pin_cpu_if_needed()  # done by `import pcx` already; XLA CPU + LAPACK c
 
 import jax  # noqa: E402
 
-_CACHE = pathlib.Path(os.environ.get("PCX_JAX_CACHE", pathlib.Path(__file__).parent.parent / ".jax_cache"))
+# The cache outlives the checkout (as the commands' own, ~/.cache/pcx/jax): a fresh clone on a machine that ran
+# the tests before compiles nothing again. Programs are keyed by their HLO, not by file paths. PCX_JAX_CACHE
+# names another folder (an empty one measures a cold run).
+_CACHE = pathlib.Path(os.environ.get("PCX_JAX_CACHE", pathlib.Path.home() / ".cache" / "pcx" / "jax-tests"))
 # Commands' main() called in-process (and their subprocesses) use the same cache, every program kept
 # (pcx._runtime.setup reads both variables).
 os.environ["JAX_COMPILATION_CACHE_DIR"] = str(_CACHE)
