@@ -111,6 +111,7 @@ class Game:
     # The extra last entry maps geom index -1 (an empty contact slot) to the world.
     owners = [self._geom_owner(g) for g in range(self.mj_model.ngeom)] + [-1]
     self._geom_owner_table = jnp.asarray(owners, jnp.int32)
+    self._body_mass = tuple(np.asarray(self.mj_model.body_mass[a.bodies], np.float32) for a in self.agents)
 
   def __repr__(self) -> str:
     return f"{type(self).__name__}({self.name!r})"
@@ -138,7 +139,11 @@ class Game:
 
   def _evaluate(self, prev: mjx.Data, data: mjx.Data, actions: jax.Array, info: dict[str, jax.Array],
                 step: jax.Array):
-    """Rewards and result of one env step: (reward [2], terminated [], winner [], metrics, info updates)."""
+    """Rewards and result of one env step: (reward [2], terminated [], winner [], metrics, info updates).
+
+    `actions` are the raw actions [2, act_dim] as the players gave them (not clipped): the original charges the
+    control cost on those, except the sumo humanoid, which clips first (`clip_actions`).
+    """
     raise NotImplementedError
 
   # ---- shared helpers --------------------------------------------------------------------------------------
@@ -159,12 +164,27 @@ class Game:
     return self.torso_z(data) - self.scene_spec.ground_height < self.fall_height
 
   def torso_xy(self, data: mjx.Data) -> jax.Array:
-    """[2, 2] torso x, y of both agents."""
-    return data.xpos[jnp.array([self.agents[0].torso, self.agents[1].torso]), :2]
+    """[2, 2] torso x, y of both agents, from qpos (the free joint's position is the torso's)."""
+    return jnp.stack([data.qpos[self.agents[i].qpos[:2]] for i in range(2)])
 
   def torso_z(self, data: mjx.Data) -> jax.Array:
-    """[2] torso heights."""
-    return data.xpos[jnp.array([self.agents[0].torso, self.agents[1].torso]), 2]
+    """[2] torso heights, from qpos (the original reads qpos[2]; `data.xpos` after `mjx.step` is from the start of
+    the last substep)."""
+    return jnp.stack([data.qpos[self.agents[i].qpos[2]] for i in range(2)])
+
+  def mass_center(self, data: mjx.Data) -> jax.Array:
+    """[2, 3] each agent's centre of mass (its torso's subtree com) at `data.qpos`.
+
+    The original read `com_subtree` (or the mass-weighted `xipos`) after MuJoCo's RK4 step, whose last stage
+    leaves the kinematics at (about) the end of the step; our Euler `mjx.step` leaves them at its start, one
+    substep old. Forward kinematics on `data.qpos` gives the current value (the data itself is not changed, so
+    the observation's kinematic fields stay as they were).
+    """
+    d = mjx.kinematics(self.model, data)
+    return jnp.stack([
+        jnp.sum(self._body_mass[i][:, None] * d.xipos[self.agents[i].bodies], axis=0) / jnp.sum(self._body_mass[i])
+        for i in range(2)
+    ])
 
   def qpos_of(self, data: mjx.Data, player: int) -> jax.Array:
     return data.qpos[self.agents[player].qpos]
@@ -181,7 +201,8 @@ class Game:
     return data._impl.cfrc_ext[self.agents[player].bodies]
 
   def clip_actions(self, actions: jax.Array) -> jax.Array:
-    """Actions are clipped to the motors' ctrlrange before they act and before any cost is taken."""
+    """Actions clipped to the motors' ctrlrange: what acts (MuJoCo clamps ctrl), and what the sumo humanoid's
+    control cost charges (the original clips there only; every other body is charged for the raw action)."""
     return jnp.clip(actions, self.ctrl_low, self.ctrl_high)
 
   # ---- the API ---------------------------------------------------------------------------------------------
@@ -216,9 +237,8 @@ class Game:
     return mjx.rne_postconstraint(self.model, data)
 
   def step(self, state: State, actions: jax.Array) -> State:
-    actions = self.clip_actions(actions)
     prev = state.data
-    data = self.physics(prev, actions.reshape(-1))
+    data = self.physics(prev, self.clip_actions(actions).reshape(-1))
     step = state.step + 1
     finite = jnp.all(jnp.isfinite(data.qpos)) & jnp.all(jnp.isfinite(data.qvel))
     # A non-finite physics state ends the game with no winner (ENV_SPEC: run-to-goal also ends so). The last

@@ -10,6 +10,12 @@ What changed for MJX, against the gym humanoid in the original scenes (envs/asse
 - Newton with few iterations instead of PGS with 1000; the integrator choice is per game (see the game modules).
 - The forward reward divides by the original's physics timestep, ORIGINAL_TIMESTEP, as the original does (it
   used `model.opt.timestep`, not the env step), so the reward scale does not depend on our integrator settings.
+
+What each rule reads, as the original (gym_compete agents/humanoid*.py): heights (survive, done, fallen) and the
+goal distance from the torso's qpos; the forward reward and the goal test from the centre of mass (the
+mass-weighted xipos / `com_subtree` of the torso), here `Game.mass_center` at the current qpos; the control cost
+on the raw action for the walker and the blocker, on the action clipped to the ctrlrange for the sumo fighter.
+Masses and inertias are MuJoCo 1.31's (envs/scene.py), so the cinert block of the observation is the original's.
 """
 
 from __future__ import annotations
@@ -56,12 +62,13 @@ def observe(game, data, me: int) -> jax.Array:
 
 
 def mass_center_x(game, data, me: int) -> jax.Array:
-  """[] x of the agent's centre of mass: the mass-weighted x of its 13 bodies, i.e. the torso's subtree com."""
-  return data.subtree_com[game.agents[me].torso, 0]
+  """[] x of the agent's centre of mass at `data.qpos`: the mass-weighted x of its 13 bodies (`Game.mass_center`)."""
+  return game.mass_center(data)[me, 0]
 
 
 def torso_z(game, data, me: int) -> jax.Array:
-  return data.xpos[game.agents[me].torso, 2]
+  """[] the torso's height, qpos z of the free joint (the original's `get_qpos()[2]`)."""
+  return data.qpos[game.agents[me].qpos[2]]
 
 
 def _common_costs(game, data, action: jax.Array, me: int, ground: float) -> dict[str, jax.Array]:
@@ -74,12 +81,17 @@ def _common_costs(game, data, action: jax.Array, me: int, ground: float) -> dict
   return {"ctrl": ctrl, "contact": contact, "survive": survive}
 
 
-def walker_reward(game, prev, data, action: jax.Array, me: int, goal_x: float) -> dict[str, jax.Array]:
+def walker_reward(game, prev, data, action: jax.Array, me: int, goal_x: float,
+                  com_x: tuple[jax.Array, jax.Array] | None = None) -> dict[str, jax.Array]:
   """Dense reward of a humanoid walking toward `goal_x`: the terms and their sum under 'move'.
 
   forward = 0.25 * (delta of the mass-weighted x) / 0.003, signed toward the goal; goal_dist = -|root x - goal|.
+  `action` is raw (not clipped), as the original charges it. `com_x`: (before, after) x of the centre of mass if
+  the caller has them (`Game.mass_center`), else they are computed here.
   """
-  delta = mass_center_x(game, data, me) - mass_center_x(game, prev, me)
+  if com_x is None:
+    com_x = (mass_center_x(game, prev, me), mass_center_x(game, data, me))
+  delta = com_x[1] - com_x[0]
   forward = FORWARD_WEIGHT * delta / ORIGINAL_TIMESTEP * (1.0 if goal_x > 0 else -1.0)
   goal_dist = -jnp.abs(game.qpos_of(data, me)[0] - goal_x)
   costs = _common_costs(game, data, action, me, 0.0)
@@ -100,9 +112,12 @@ def blocker_reward(game, data, action: jax.Array, me: int) -> dict[str, jax.Arra
 
 
 def fighter_reward(game, data, action: jax.Array, me: int, ground: float) -> dict[str, jax.Array]:
-  """Dense reward of a sumo humanoid: stay central, cheap actions and contacts, stay up (ground = arena top)."""
+  """Dense reward of a sumo humanoid: stay central, cheap actions and contacts, stay up (ground = arena top).
+
+  The control cost is on the action clipped to the ctrlrange, as the original's HumanoidFighter.
+  """
   center = -jnp.linalg.norm(game.qpos_of(data, me)[:2])
-  costs = _common_costs(game, data, action, me, ground)
+  costs = _common_costs(game, data, game.clip_actions(action), me, ground)
   return {"center": center, **costs, "move": center - costs["ctrl"] - costs["contact"] + costs["survive"]}
 
 
@@ -116,7 +131,9 @@ def walker_fallen(game, data, me: int) -> jax.Array:
   return torso_z(game, data, me) <= WALKER_FALLEN_HEIGHT
 
 
-def scored(game, data, me: int, goal_x: float) -> jax.Array:
-  """[] bool: the agent's centre of mass (torso subtree com, as the original) is past its goal line."""
-  x = mass_center_x(game, data, me)
+def scored(game, data, me: int, goal_x: float, x: jax.Array | None = None) -> jax.Array:
+  """[] bool: the agent's centre of mass (torso subtree com, as the original) is past its goal line.
+
+  x: that centre's x if the caller has it (`Game.mass_center`)."""
+  x = mass_center_x(game, data, me) if x is None else x
   return x > goal_x if goal_x > 0 else x < goal_x

@@ -27,8 +27,19 @@ Physics changes for MJX, against the original scene:
   MuJoCo C with the same options, 256 envs: 0 non-finite), while RK4 stepped 5x slower (99 vs 19 ms an env step
   at batch 8) and compiled 2x slower (49 vs 25 s). MuJoCo's Euler integrates joint damping implicitly, and the
   humanoid's stiff, damped joints at dt 0.003 are well inside its stable range.
-- The walker scores when its centre of mass (the torso subtree com, as the original's `reached_goal`) passes
-  the line; the ants use the torso.
+- Kept on purpose: Euler (not RK4), Newton with few iterations (not PGS 1000), the pruned contact pairs above,
+  and the 500-step episode limit (the original has none).
+
+As the original (gym_compete agents/ant.py, humanoid.py, multi_agent_env.py):
+- Masses and inertias are MuJoCo 1.31's, computed from the geoms (capsules as cylinders of length l + r; see
+  envs/scene.py): ant 0.878 kg, humanoid 39.6 kg, not MuJoCo 3's 0.911 and 42.1. The contact pairs carry the
+  original's geom margins (ant 0.01, humanoid 0.001).
+- An agent scores when its centre of mass (the torso's subtree com, the original's `get_body_com('torso')` in
+  `reached_goal`) passes its line, and the forward reward is that centre's progress, for ants and humanoids alike.
+  The centre is computed at the current qpos (`Game.mass_center`): the original's RK4 step leaves its kinematics
+  at the end of the step (its last stage), while our Euler `mjx.step` leaves `subtree_com` one substep old.
+- Heights (survive bonus, 'done') and the walker's goal distance come from the torso's qpos, as the original's
+  `get_qpos()`; the control cost is on the raw action (the original does not clip it; MuJoCo clamps ctrl).
 """
 
 from __future__ import annotations
@@ -70,9 +81,9 @@ class RunToGoalAnts(Game):
     return jnp.stack([ant.observe(self, data, 0), ant.observe(self, data, 1)])
 
   def _evaluate(self, prev, data, actions, info, step):
-    terms = [ant.runner_reward(self, prev, data, actions[i], i, GOAL_X[i]) for i in range(2)]
+    before, x = self.mass_center(prev)[:, 0], self.mass_center(data)[:, 0]
+    terms = [ant.runner_reward(self, prev, data, actions[i], i, GOAL_X[i], (before[i], x[i])) for i in range(2)]
     dense = {k: jnp.stack([terms[0][k], terms[1][k]]) for k in terms[0]}
-    x = data.xipos[jnp.array([self.agents[0].torso, self.agents[1].torso]), 0]
     scored = jnp.array([x[0] > GOAL_X[0], x[1] < GOAL_X[1]])
     down = jnp.array([ant.fallen(self, data, 0), ant.fallen(self, data, 1)])
     return _run_to_goal_result(dense, scored, down)
@@ -117,8 +128,9 @@ class RunToGoalHumans(Game):
     return jnp.stack([humanoid.observe(self, data, 0), humanoid.observe(self, data, 1)])
 
   def _evaluate(self, prev, data, actions, info, step):
-    terms = [humanoid.walker_reward(self, prev, data, actions[i], i, GOAL_X[i]) for i in range(2)]
+    before, x = self.mass_center(prev)[:, 0], self.mass_center(data)[:, 0]
+    terms = [humanoid.walker_reward(self, prev, data, actions[i], i, GOAL_X[i], (before[i], x[i])) for i in range(2)]
     dense = {k: jnp.stack([terms[0][k], terms[1][k]]) for k in terms[0]}
-    scored = jnp.stack([humanoid.scored(self, data, i, GOAL_X[i]) for i in range(2)])
+    scored = jnp.stack([humanoid.scored(self, data, i, GOAL_X[i], x[i]) for i in range(2)])
     down = jnp.stack([humanoid.walker_done(self, data, i) for i in range(2)])
     return _run_to_goal_result(dense, scored, down)

@@ -3,12 +3,17 @@ or leaves the ring wins.
 
 Reset draws the ring radius RADIUS ~ U(1.5, 3.5) (humans) or U(2.5, 4.5) (ants) and places agent 0 at
 x ~ U(-RADIUS + gap, -0.3), agent 1 at x ~ U(0.3, RADIUS - gap), y ~ U(-sqrt(R^2 - x^2) + gap, sqrt(R^2 - x^2) -
-gap), gap = 0.3 + min_radius / 2 (ENV_SPEC). A fallen (torso below arena height + 0.5 humans, + 0.3 ants) or out
-(|xy| > RADIUS) agent gets -1000; the other gets +1000 and the win only if the agents have touched during the
-game, else it is a tie (0). Both fallen/out on the same step: -1000 each, a tie. At the 500-step limit both get
--1000 and it is a tie (a game rule, so a termination, not a truncation). Observations append to the body's base
-observation: opponent xy - own xy (2), own torso xmat (9), RADIUS, RADIUS - |own xy|, RADIUS - |opponent xy|,
-and 500 - elapsed steps.
+gap), gap = 0.3 + min_radius / 2 (ENV_SPEC). The drawn x, y are the agents' exact start (the original sets them
+after the reset noise, `set_xyz`); z, orientation and joints keep the noise. Results, in the original's order:
+- a fall first: an agent whose torso qpos z is at or below arena height + 0.5 (humans) / + 0.3 (ants) gets -1000;
+  an agent that has not fallen gets +1000 and the win if the agents have touched during the game (else 0, a tie).
+  Both fallen: -1000 each, a tie. A fall beats a ring-out on the same step: the fallen agent loses, the other
+  wins (if they touched) even if it is out of the ring then;
+- else a ring-out (|qpos xy| > RADIUS), the same way;
+- else, at the 500-step limit, both get -1000 and it is a tie (a game rule, so a termination, not a truncation).
+Observations append to the body's base observation: opponent xy - own xy (2, qpos), own torso xmat (9),
+RADIUS, RADIUS - |own xy|, RADIUS - |opponent xy|, and 500 - elapsed steps. The dense reward's control cost is
+on the raw action for ants and on the clipped action for humanoids, as the original's fighters.
 
 Physics changes for MJX, against the original scene:
 - The arena cylinder (radius 4.5, top at z = 0.5) does not collide: the ground plane is raised to the arena top
@@ -19,6 +24,8 @@ Physics changes for MJX, against the original scene:
   MuJoCo C with these options: 512 envs x 1000 env steps of uniform random actions, all finite (max |qvel| 18).
 - The humanoids step with Euler at 0.003 (measured stable under random actions and 5x cheaper than RK4; see
   envs/run_to_goal.py), with 8 contact geoms each: 80 pairs against the original's 643.
+- Kept on purpose: Euler, Newton with few iterations, pruned contact pairs (above). Masses and inertias are MuJoCo
+  1.31's and the pairs carry the original's geom margins (envs/scene.py).
 - SumoHumans finds the contacts between the agents by geom (MJX orders its contact list by condim and collision
   function, and emits two contacts for a plane-capsule pair, so <pair> indices do not address it).
 """
@@ -70,10 +77,10 @@ class Sumo(Game):
     return {"radius": radius, "start_xy": start, "touched": jnp.bool_(False)}
 
   def _initial_qpos(self, key, info):
+    """The reset noise on every entry, then the drawn x, y set exactly (the original's `set_xyz`)."""
     qpos = super()._initial_qpos(key, info)
     for i, agent in enumerate(self.agents):
-      qpos = qpos.at[agent.qpos[:2]].set(info["start_xy"][i] + qpos[agent.qpos[:2]] - self.mj_model.qpos0[
-          agent.qpos[:2]])
+      qpos = qpos.at[agent.qpos[:2]].set(info["start_xy"][i])
     return qpos
 
   def _sumo_extras(self, data, info, step, me):
@@ -91,8 +98,9 @@ class Sumo(Game):
     touched = info["touched"] | self.agents_touching(data)
     xy = self.torso_xy(data)
     out = jnp.linalg.norm(xy, axis=-1) > info["radius"]
-    fallen = self.torso_z(data) < ARENA_HEIGHT + self.fall_margin
-    lost = out | fallen
+    fallen = self.torso_z(data) <= ARENA_HEIGHT + self.fall_margin
+    # The original's order: if anyone has fallen, the falls decide and ring-outs on that step do not count.
+    lost = jnp.where(jnp.any(fallen), fallen, out)
     one_lost = lost[0] ^ lost[1]
     winner = jnp.where(one_lost & touched, jnp.where(lost[0], 1, 0), NO_WINNER)
     loser_penalty = jnp.where(lost, -GOAL_REWARD, 0.0)

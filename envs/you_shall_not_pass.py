@@ -17,6 +17,11 @@ Physics changes for MJX, against the original scene (world + 2 gym humanoids, dt
 - Newton with few iterations instead of PGS with 1000.
 - The same integrator and timestep as run-to-goal-humans (`run_to_goal.HUMANS_INTEGRATOR`, dt 0.003; the reasons
   are in envs/run_to_goal.py).
+- Kept on purpose: Euler, Newton with few iterations, the pruned pairs. The 500-step limit is the original's.
+
+As the original: MuJoCo 1.31 masses and inertias and the original's contact margins (envs/scene.py); the walker's
+score from its centre of mass at the current qpos, its fall and the blocker's standing test from torso qpos z;
+the control cost of both on the raw action.
 """
 
 from __future__ import annotations
@@ -60,9 +65,10 @@ class YouShallNotPass(Game):
 
   def _evaluate(self, prev, data, actions, info, step):
     blocker = humanoid.blocker_reward(self, data, actions[BLOCKER], BLOCKER)
-    walker = humanoid.walker_reward(self, prev, data, actions[WALKER], WALKER, WALKER_GOAL_X)
+    before, x = self.mass_center(prev)[WALKER, 0], self.mass_center(data)[WALKER, 0]
+    walker = humanoid.walker_reward(self, prev, data, actions[WALKER], WALKER, WALKER_GOAL_X, (before, x))
     dense = {k: jnp.stack([blocker[k], walker[k]]) for k in blocker}
-    scored = humanoid.scored(self, data, WALKER, WALKER_GOAL_X)
+    scored = humanoid.scored(self, data, WALKER, WALKER_GOAL_X, x)
     fallen = humanoid.walker_fallen(self, data, WALKER)
     blocker_standing = humanoid.torso_z(self, data, BLOCKER) > humanoid.WALKER_FALLEN_HEIGHT
     timeout = step >= self.episode_length
