@@ -103,6 +103,7 @@ class AntRaceC:
     self.spec = spec
     self.model = mujoco.MjModel.from_xml_string(spec.xml)
     self.data = mujoco.MjData(self.model)
+    self._kin = mujoco.MjData(self.model)
     self.dt = float(self.model.opt.timestep) * spec.frame_skip
     self._torsos = np.array(spec.torso)
     self._bodies = np.stack(spec.bodies)
@@ -129,6 +130,14 @@ class AntRaceC:
     mujoco.mj_rnePostConstraint(m, d)
     return self.observe()
 
+  def mass_center_x(self) -> np.ndarray:
+    """[2] x of each ant's centre of mass at the current qpos (`Game.mass_center`), on a scratch data."""
+    m, k = self.model, self._kin
+    k.qpos[:] = self.data.qpos
+    mujoco.mj_kinematics(m, k)
+    mass = m.body_mass[self._bodies]
+    return np.sum(mass * k.xipos[self._bodies, 0], axis=1) / np.sum(mass, axis=1)
+
   def cfrc_ext(self) -> np.ndarray:
     """[2, 78] clipped external contact forces of each player's 13 bodies, flattened (`Game.cfrc_ext_of`)."""
     forces = self.data.cfrc_ext[self._bodies].reshape(2, -1)
@@ -144,8 +153,9 @@ class AntRaceC:
   def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool, dict]:
     """actions [2, act_dim] -> (obs [2, obs_dim], reward [2], terminated, terms), as `RunToGoalAnts.step`."""
     m, d, s = self.model, self.data, self.spec
+    raw = np.asarray(actions)
     actions = np.clip(actions, s.ctrl_low, s.ctrl_high)
-    prev_x = d.xipos[self._torsos, 0].copy()
+    prev_x = self.mass_center_x()
     mujoco.mj_getState(m, d, self._saved, self._state_kind)
     warnings = int(d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number)
     t0 = time.perf_counter()
@@ -163,11 +173,11 @@ class AntRaceC:
       zeros = {k: np.zeros(2) for k in ("forward", "ctrl", "contact", "survive", "move", "goal")}
       return self.observe(), np.zeros(2), True, {**zeros, "nonfinite": True}
     # Dense terms of `ant.runner_reward`, per player.
-    x = d.xipos[self._torsos, 0]
-    z = d.xpos[self._torsos, 2]
+    x = self.mass_center_x()
+    z = d.qpos[self._qpos[:, 2]]
     sign = np.sign(np.array(s.goal_x))
     forward = (x - prev_x) / self.dt * sign
-    ctrl = 0.5 * np.sum(np.square(actions), axis=1)
+    ctrl = 0.5 * np.sum(np.square(raw), axis=1)
     cfrc = self.cfrc_ext()
     contact = 0.5e-3 * np.sum(np.square(cfrc), axis=1)
     survive = np.where(z >= s.stand_height, 1.0, -1.0)
@@ -483,10 +493,9 @@ def self_check(name: str = "run-to-goal-ants", steps: int = 40, seed: int = 0) -
     obs, reward, terminated, terms = race.step(actions)
     if terms["nonfinite"]:
       continue
-    clipped = np.clip(actions, spec.ctrl_low, spec.ctrl_high)
     j_obs = np.asarray(observe(mjx.put_data(m, race.data)))
     j_reward, j_term, _, j_metrics, _ = evaluate(mjx.put_data(m, prev), mjx.put_data(m, race.data),
-                                                 jnp.asarray(clipped, jnp.float32))
+                                                 jnp.asarray(actions, jnp.float32))
     scale = lambda x: np.maximum(1.0, np.abs(x))
     diffs["obs"] = max(diffs["obs"], float(np.max(np.abs(obs - j_obs) / scale(obs))))
     diffs["reward"] = max(diffs["reward"], float(np.max(np.abs(reward - np.asarray(j_reward)) / scale(reward))))

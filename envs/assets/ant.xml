@@ -2,6 +2,8 @@
   pcx ant: one quadruped, written for pcx from the facts of the gym ant (MIT): torso sphere of radius 0.25,
   four legs of three capsules each (hip segment, thigh, shin), hinge hips about z (+-30 deg) and hinge ankles,
   density 5, friction 1 / 0.5 / 0.5, 8 motors of gear 150 with ctrlrange [-1, 1]. nq 15, nv 14, 13 bodies.
+  Masses and inertias: MuJoCo 1.31's from the geoms (0.878 kg, not MuJoCo 3's 0.911), set at composition by
+  envs/scene.py; geom margin 0.01 as the original, carried by the scene's pairs.
 
   Collision pruning: no geom collides by contype/conaffinity (all 0). The scene builder (envs/scene.py) adds
   explicit <pair>s for the geoms of class "contact" only: the torso and the four shins (the parts that touch

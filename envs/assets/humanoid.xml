@@ -3,7 +3,10 @@
   as in gym: a torso of three geoms (chest capsule, head sphere, upper-waist capsule), lower waist, pelvis (butt
   capsule), two legs (thigh and shin capsules, a foot sphere), two arms (upper-arm capsule, lower-arm capsule and
   hand sphere); 13 bodies, a free root and 17 hinges (nq 24, nv 23); 17 motors with the gym gears and ctrlrange
-  [-0.4, 0.4]; density 1000 (the MuJoCo default), inertia from the geoms.
+  [-0.4, 0.4]; density 1000 (the MuJoCo default). Masses and inertias come from the geoms by MuJoCo 1.31's
+  formulas (capsule = cylinder of length l + r), written as explicit <inertial>s at composition (envs/scene.py):
+  39.6 kg as in the original, not the 42.1 kg that MuJoCo 3 makes of this file. Geom margin 0.001 as the
+  original; the scene's pairs carry it.
 
   Left out against gym: the two fixed tendons (hip_y - knee), which carry no actuator, stiffness or limit there
   and so exert no force; materials; the arm camera.

@@ -136,7 +136,10 @@ def test_sumo_touch_is_contact_between_the_agents_only(sumo):
   zeros = jnp.zeros((BATCH, 2, game.act_dim))
   for _ in range(80):
     state = step(state, zeros)
-  assert bool(jnp.all(state.data._impl.contact.dist.min(axis=-1) < 0))  # the feet are on the ground
+  # The feet are on the ground: in contact, i.e. within the pairs' margin (0.01, the original's ant margin; a
+  # resting ant floats at about that distance, since the contact constraint acts on dist - margin).
+  margin = float(game.mj_model.pair_margin.max())
+  assert bool(jnp.all(state.data._impl.contact.dist.min(axis=-1) < margin))
   assert not bool(jnp.any(state.info["touched"]))
   qpos = state.data.qpos
   qpos = qpos.at[:2, a1[:3]].set(qpos[:2, a0[:3]] + jnp.array([0.3, 0.0, 0.0]))  # envs 0, 1: ant 1 on ant 0

@@ -152,8 +152,9 @@ def test_ant_progress_and_goal_from_the_subtree_centre_of_mass():
   qpos[0, a0.qpos[0]], qpos[1, a0.qpos[0]] = 4.03, 4.1
   qvel[2, a0.qvel[4]] = 5.0
   state = reset(jax.random.split(jax.random.PRNGKey(0), BATCH))
-  data = jax.vmap(lambda d, q, v: mjx.forward(game.model, d.replace(qpos=q, qvel=v)))(
-      state.data, jnp.asarray(qpos, jnp.float32), jnp.asarray(qvel, jnp.float32))
+  # No forward pass on the edit: the step's first substep runs one, and the progress reads the centre of mass at
+  # qpos (before and after), so the stale kinematics of the edited state do not enter.
+  data = state.data.replace(qpos=jnp.asarray(qpos, jnp.float32), qvel=jnp.asarray(qvel, jnp.float32))
   state = step(state.replace(data=data), jnp.zeros((BATCH, 2, game.act_dim)))
   np.testing.assert_array_equal(np.asarray(state.winner)[:3], [NO_WINNER, 0, NO_WINNER])
   forward = np.asarray(state.metrics["reward/forward"])[:, 0]
