@@ -90,7 +90,10 @@ def test_shapes_and_step_keeps_the_pytree(name):
   for a, b in zip(jax.tree.leaves(state), jax.tree.leaves(after)):
     assert (a.shape, a.dtype, a.weak_type) == (b.shape, b.dtype, b.weak_type)
   assert not bool(after.terminated) and int(after.winner) == NO_WINNER
-  np.testing.assert_allclose(after.reward, after.metrics["reward/goal"] + after.metrics["reward/move"], rtol=1e-6)
+  # float32: the move reward sums terms of size 5 (survive, goal distance), so XLA's fusions may round it
+  # differently by a few 1e-7 where it computes the reward and where it reports the metric.
+  np.testing.assert_allclose(after.reward, after.metrics["reward/goal"] + after.metrics["reward/move"], rtol=1e-6,
+                             atol=1e-5)
 
 
 @pytest.mark.parametrize("name", HUMAN_GAMES)
