@@ -37,6 +37,7 @@ def _parser() -> argparse.ArgumentParser:
   p.add_argument("--agent", required=True, help="agent A (zoo:..., an agent folder, still, random)")
   p.add_argument("--opponents", nargs="+", default=["still", "random"], help="opponents B (default still random)")
   p.add_argument("--games", type=int, default=8, help="games per matchup and side (default 8)")
+  p.add_argument("--batch", type=int, default=8, help="our games per compiled call (default 8)")
   p.add_argument("--seed", type=int, default=0)
   p.add_argument("--max-steps", type=int, default=None, help="step cap (default: the game's episode_length)")
   p.add_argument("--source", default=None, help="gym-compete checkout (default $PCX_GYM_COMPETE)")
@@ -54,6 +55,8 @@ def main(argv=None) -> int:
   from envs import reference
   if args.env not in envs.ALL_ENVS:
     return _cli.fail(PROG, f"--env: unknown game {args.env!r}; known: {', '.join(envs.ALL_ENVS)}")
+  if not 1 <= args.batch <= 4096:
+    return _cli.fail(PROG, f"--batch must be in [1, 4096], got {args.batch}")
   if not 1 <= args.games <= 4096:
     return _cli.fail(PROG, f"--games must be in [1, 4096], got {args.games}")
   try:
@@ -69,7 +72,7 @@ def main(argv=None) -> int:
   start = time.time()
   try:
     rows = parity.parity_rows(args.env, args.agent, args.opponents, games=args.games, seed=args.seed,
-                              max_steps=args.max_steps, source_dir=source, ours=not args.reference_only,
+                              max_steps=args.max_steps, source_dir=source, ours=not args.reference_only, batch_size=args.batch,
                               log=lambda s: print(s, file=sys.stderr, flush=True))
   except AgentLoadError as e:
     return _cli.fail(PROG, str(e))

@@ -80,9 +80,13 @@ def _copy_model(model):
 
 
 def parity_rows(game_name: str, agent: str, opponents: list[str], *, games: int = 8, seed: int = 0,
-                max_steps: int | None = None, source_dir=None, ours: bool = True,
+                max_steps: int | None = None, source_dir=None, ours: bool = True, batch_size: int | None = 8,
                 log=print) -> list[dict[str, Any]]:
-  """One row per opponent: A's win/tie/loss/fall rates in ours and in the reference, and their differences."""
+  """One row per opponent: A's win/tie/loss/fall rates in ours and in the reference, and their differences.
+
+  `batch_size`: our games per jitted call (one compiled program serves any `games`; the persistent compilation
+  cache keeps it across runs).
+  """
   import envs
   game = envs.make(game_name)
   policy_a, params_a, manifest = ev.resolve(agent, game)
@@ -103,7 +107,7 @@ def parity_rows(game_name: str, agent: str, opponents: list[str], *, games: int 
     if ours:
       t = time.time()
       row["ours"] = ev.evaluate(game, policy_a, params_a, policy_b, params_b, games=games, key=seed, seat=seat,
-                                max_steps=steps)
+                                max_steps=steps, batch_size=batch_size)
       row["ours"]["seconds"] = round(time.time() - t, 1)
       row["difference"] = {k: _diff(row["ours"].get(k), row["reference"].get(k))
                            for k in ("win_rate", "tie_rate", "loss_rate", "fall_rate")}
