@@ -70,31 +70,37 @@ def main(argv=None) -> int:
   from pcx import parity
   from pcx.checkpoint import AgentLoadError
   start = time.time()
-  try:
-    rows = parity.parity_rows(args.env, args.agent, args.opponents, games=args.games, seed=args.seed,
-                              max_steps=args.max_steps, source_dir=source, ours=not args.reference_only, batch_size=args.batch,
-                              log=lambda s: print(s, file=sys.stderr, flush=True))
-  except AgentLoadError as e:
-    return _cli.fail(PROG, str(e))
   out = pathlib.Path(args.out)
   out.mkdir(parents=True, exist_ok=True)
   path = out / f"{args.env}.json"
   old = json.loads(path.read_text())["rows"] if path.exists() else []
-  played = {(r["agent"], r["opponent"]) for r in rows}
-  rows = [r for r in old if (r["agent"], r["opponent"]) not in played] + rows
-  result = {
-      "env": args.env,
-      "rows": rows,
-      "settings": {"seed": args.seed, "source": "openai/multiagent-competition (local checkout, not shipped)",
-                   "reference": "MuJoCo C on the original scene XML: RK4, PGS, the scene's iterations, all "
-                                "contacts, MuJoCo 1.31 masses; rules in numpy (envs/reference.py)",
-                   "ours": "pcx MJX game (pcx.evaluate.evaluate)"},
-      "device": {"jax": jax.devices()[0].device_kind, "platform": platform.platform(),
-                 "cpus": os.cpu_count()},
-      "seconds": round(time.time() - start, 1),
-  }
-  path.write_text(json.dumps(result, indent=1, default=float) + "\n")
-  (out / f"{args.env}.md").write_text(f"# Parity: {args.env}\n\n" + parity.markdown_table(rows))
+
+  def save(new_rows):  # after every row, so a run cut short keeps what it played
+    played = {(r["agent"], r["opponent"]) for r in new_rows}
+    rows = [r for r in old if (r["agent"], r["opponent"]) not in played] + list(new_rows)
+    result = {
+        "env": args.env,
+        "rows": rows,
+        "settings": {"seed": args.seed, "source": "openai/multiagent-competition (local checkout, not shipped)",
+                     "reference": "MuJoCo C on the original scene XML: RK4, PGS, the scene's iterations, all "
+                                  "contacts, MuJoCo 1.31 masses; rules in numpy (envs/reference.py)",
+                     "ours": "pcx MJX game (pcx.evaluate.evaluate)"},
+        "device": {"jax": jax.devices()[0].device_kind, "platform": platform.platform(),
+                   "cpus": os.cpu_count()},
+        "seconds": round(time.time() - start, 1),
+    }
+    path.write_text(json.dumps(result, indent=1, default=float) + "\n")
+    (out / f"{args.env}.md").write_text(f"# Parity: {args.env}\n\n" + parity.markdown_table(rows))
+    return rows
+
+  try:
+    rows = parity.parity_rows(args.env, args.agent, args.opponents, games=args.games, seed=args.seed,
+                              max_steps=args.max_steps, source_dir=source, ours=not args.reference_only,
+                              batch_size=args.batch, log=lambda s: print(s, file=sys.stderr, flush=True),
+                              on_row=save)
+  except AgentLoadError as e:
+    return _cli.fail(PROG, str(e))
+  rows = save(rows)
   print(parity.markdown_table(rows))
   return 0
 

@@ -81,11 +81,11 @@ def _copy_model(model):
 
 def parity_rows(game_name: str, agent: str, opponents: list[str], *, games: int = 8, seed: int = 0,
                 max_steps: int | None = None, source_dir=None, ours: bool = True, batch_size: int | None = 8,
-                log=print) -> list[dict[str, Any]]:
+                log=print, on_row=None) -> list[dict[str, Any]]:
   """One row per opponent: A's win/tie/loss/fall rates in ours and in the reference, and their differences.
 
   `batch_size`: our games per jitted call (one compiled program serves any `games`; the persistent compilation
-  cache keeps it across runs).
+  cache keeps it across runs). `on_row(rows)`: called with the rows so far after each one (to save them).
   """
   import envs
   game = envs.make(game_name)
@@ -113,6 +113,8 @@ def parity_rows(game_name: str, agent: str, opponents: list[str], *, games: int 
                            for k in ("win_rate", "tie_rate", "loss_rate", "fall_rate")}
     log(_row_line(row))
     rows.append(row)
+    if on_row is not None:
+      on_row(rows)
   return rows
 
 
