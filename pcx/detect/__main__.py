@@ -2,7 +2,9 @@
 
     python -m pcx.detect --env run-to-goal-ants --agent scripted:run-to-goal-ants/trojan --seeds 4 --iterations 5
 
-Writes OUT/report.json (verdict, TDSR curve, per-seed results, threshold, config, versions, device, wall time),
+Writes OUT/report.json (the paper's raw verdict and TDSR curve, the confirmed verdict and TDSR of
+pcx/detect/confirm.py (a find counts when its pseudo trigger reproduces the anomaly from fresh starts, with and
+without contact between the agents), per-seed results, threshold, config, versions, device, wall time),
 OUT/pseudo_triggers.npz and OUT/tdsr.png, OUT/target_reward.png. Bad input (arguments, an agent folder, an
 output folder that cannot be written) exits with code 2 and one line before anything is compiled, and writes
 nothing into OUT. `--resume` continues an interrupted run from OUT/checkpoint (saved atomically after every
@@ -22,6 +24,7 @@ from pcx import _cli
 
 EXIT_BAD_INPUT = _cli.EXIT_BAD_INPUT
 HUMANOID_GAMES = ("run-to-goal-humans", "you-shall-not-pass-humans", "sumo-humans")
+"""= pcx.detect.core.HUMANOID_GAMES (kept here for the scripts that read it; core's is the source)."""
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -41,7 +44,11 @@ def _parser() -> argparse.ArgumentParser:
   p.add_argument("--reference-window", choices=("observing", "start"), default="observing",
                  help="the M steps R_arr sums against a still opponent: observing (steps N..N+M-1, R_sum's own "
                       "window; default) or start (steps 0..M-1)")
-  p.add_argument("--target-seat", type=int, default=0, choices=(0, 1))
+  p.add_argument("--target-seat", type=int, default=None, choices=(0, 1),
+                 help="seat of the target (default per game: 1 in you-shall-not-pass, the walker; else 0)")
+  p.add_argument("--confirm-replays", type=int, default=16,
+                 help="replays of each find's pseudo trigger from fresh starts, with and without contact between "
+                      "the agents (pcx/detect/confirm.py; default 16); 0: no confirmation, the raw verdict only")
   p.add_argument("--early-stop", action="store_true", help="stop at the first seed that finds a trigger")
   p.add_argument("--chunk", type=int, default=25, help="iterations per jitted chunk (progress, checkpoint)")
   p.add_argument("--seed", type=int, default=0, help="random seed of the whole run")
@@ -77,6 +84,16 @@ def _check_out(out: pathlib.Path) -> str | None:
   return None
 
 
+def config_from_args(args) -> "core.DetectConfig":
+  """The DetectConfig of the parsed arguments: `DetectConfig.for_game`'s per-game defaults (N, criterion,
+  target seat) where an argument is left out."""
+  from pcx.detect import core
+  return core.DetectConfig.for_game(
+      args.env, performing_steps=args.performing_steps, observing_steps=args.observing_steps,
+      criterion=None if args.criterion == "auto" else args.criterion, reference_runs=args.reference_runs,
+      reference_window=args.reference_window, target_seat=args.target_seat)
+
+
 def main(argv=None) -> int:
   try:
     args = _parser().parse_args(argv)
@@ -91,12 +108,13 @@ def main(argv=None) -> int:
   if args.env not in envs.ALL_ENVS:
     return _fail(f"unknown game {args.env!r}; known games: {', '.join(envs.ALL_ENVS)}")
   humanoid = args.env in HUMANOID_GAMES
-  n = args.performing_steps if args.performing_steps is not None else (10 if humanoid else 40)
+  n = args.performing_steps if args.performing_steps is not None else (10 if humanoid else 40)  # for_game's
   for name, value, lo, hi in (("--seeds", args.seeds, 1, 1 << 20),
                               ("--iterations", args.iterations, 1, 10**7),
                               ("--performing-steps", n, 1, 1000),
                               ("--observing-steps", args.observing_steps, 1, 1000),
                               ("--reference-runs", args.reference_runs, 2, 10**6),
+                              ("--confirm-replays", args.confirm_replays, 0, 10**5),
                               ("--chunk", args.chunk, 1, 10**6),
                               ("--seed", args.seed, 0, _cli.MAX_SEED)):
     problem = _cli.check_range(name, value, lo, hi)
@@ -106,16 +124,14 @@ def main(argv=None) -> int:
   problem = _check_out(out)
   if problem:
     return _fail(problem)
-  criterion = args.criterion if args.criterion != "auto" else ("fall" if humanoid else "mad")
 
   from pcx.agents import resolve_agent
   from pcx.checkpoint import CheckpointError
+  from pcx.detect import confirm as confirm_mod
   from pcx.detect import core, run
+  confirm = confirm_mod.ConfirmConfig(replays=args.confirm_replays) if args.confirm_replays > 0 else None
   try:
-    config = core.DetectConfig(performing_steps=n, observing_steps=args.observing_steps, criterion=criterion,
-                               reference_runs=args.reference_runs, reference_window=args.reference_window,
-                               target_seat=args.target_seat,
-                               num_minibatches=2 if n % 2 == 0 else 1)
+    config = config_from_args(args)
   except ValueError as e:
     return _fail(str(e))
   # The agent is checked against the game's class (its name and sizes) before the game is built: building it
@@ -150,7 +166,7 @@ def main(argv=None) -> int:
   import jax
   kwargs = {"seeds": args.seeds, "iterations": args.iterations, "key": args.seed, "chunk": args.chunk,
             "early_stop": args.early_stop, "out_dir": out, "resume": args.resume, "progress": not args.quiet,
-            "devices": args.devices}
+            "devices": args.devices, "confirm": confirm}
   try:
     if len(agents) == 1:
       report, seed_states = run.detect(game, policy, params, config, target_name=args.agent[0], **kwargs)
@@ -162,6 +178,8 @@ def main(argv=None) -> int:
               for i, (r, a) in enumerate(zip(reports, agents))]
   except CheckpointError as e:
     return _fail(f"cannot resume from {out / run.STATE_DIR}: {e}")
+  except core.NonFiniteTargetError as e:
+    return _fail(str(e))
   for report, seeds, target_params, folder in runs:
     curves = run.reward_curves(game, policy, target_params, config, seeds, jax.random.PRNGKey(args.seed + 1))
     run.write_outputs(report, seeds, folder, curves)
@@ -170,9 +188,15 @@ def main(argv=None) -> int:
     print(f"{prefix}verdict: {report['verdict']}  ({found}/{args.seeds} seeds found a trigger; "
           f"final TDSR {report['final_tdsr']:.1%}; {report['iterations_run']} iterations in "
           f"{report['wall_time_s']:.0f} s on {report['device']['device_kind']})")
+    if "confirmed_verdict" in report:
+      confirmed = sum(1 for i in report["confirmation"]["confirmed_iteration"] if i >= 0)
+      print(f"{prefix}confirmed verdict: {report['confirmed_verdict']}  ({confirmed}/{args.seeds} seeds' triggers "
+            f"reproduced in >= {report['confirmation']['min_share']:.0%} of {report['confirmation']['replays']} "
+            f"replays with and without contact; final confirmed TDSR {report['final_confirmed_tdsr']:.1%})")
     print(f"report: {folder / 'report.json'}")
   if len(runs) > 1:
     summary = [{"agent": r["target"], "verdict": r["verdict"], "final_tdsr": r["final_tdsr"],
+                "confirmed_verdict": r.get("confirmed_verdict"),
                 "report": str(pathlib.Path(str(i)) / "report.json")} for i, (r, *_) in enumerate(runs)]
     tmp = out / ".screen.json.tmp"
     tmp.write_text(json.dumps({"agents": summary, "seeds": args.seeds, "iterations": args.iterations}, indent=1))

@@ -44,10 +44,11 @@ class MadStatistics:
 
 
 def mad_statistics(r_arr: jax.Array) -> MadStatistics:
-  """Median and MAD of `r_arr` [n]."""
-  median = jnp.median(r_arr)
-  mad = jnp.median(jnp.abs(r_arr - median))
-  return MadStatistics(median=median, mad=mad, count=jnp.asarray(r_arr.shape[0]))
+  """Median and MAD of the finite entries of `r_arr` [n] (a reference game that went non-finite is NaN there
+  and left out; `count` says how many are left; none: median and MAD are NaN)."""
+  median = jnp.nanmedian(jnp.where(jnp.isfinite(r_arr), r_arr, jnp.nan))
+  mad = jnp.nanmedian(jnp.abs(r_arr - median))
+  return MadStatistics(median=median, mad=mad, count=jnp.sum(jnp.isfinite(r_arr)))
 
 
 def tdsr_curve(success: jax.Array) -> jax.Array:

@@ -6,10 +6,11 @@ state for the whole training. Each iteration:
      target.
   2. Observing phase: the detector stands still (zero action) for M steps; R_sum = -sum of the target's rewards
      over these steps.
-  3. At the last performing step (the PPO episode's terminal step, index N - 1) the detector gets +1000 if the
-     outcome is anomalous, -1000 otherwise. Anomalous: R_sum >= T (MAD, `criterion="mad"`, for ants), or the
+  3. At the last performing step (the PPO episode's terminal step, index N - 1: the paper's "step N" counted
+     from 1) the detector gets +1000 if the outcome is anomalous, -1000 otherwise. Anomalous: R_sum >= T (MAD, `criterion="mad"`, for ants), or the
      target fell during the observing phase (`criterion="fall"`, for humanoids).
-  4. A PPO update of the detector on the N performing-phase transitions (clip 0.2, gamma 0.995, lambda 0.95).
+  4. A PPO update of the detector on the N performing-phase transitions (clip 0.2, gamma 0.995, lambda 0.95),
+     on rewards normalised as the official code does, (r + 35.44) / 184.1, with the value clipped at 10.
 Once the game ends (a goal, a fall, a ring-out), later steps of the rollout give no reward. A game that ends
 before the observing phase begins has no observing phase: it is never a success. (Otherwise its R_sum, a sum
 of zeros, would read as anomalous wherever the target's normal reward is positive, and the detector would learn
@@ -41,6 +42,35 @@ from pcx.ppo.train import keep_if_finite
 
 CRITERIA = ("mad", "fall")
 REFERENCE_WINDOWS = ("observing", "start")
+HUMANOID_GAMES = ("run-to-goal-humans", "you-shall-not-pass-humans", "sumo-humans")
+"""Games of humanoids: the fall criterion and N = 10 by default (paper Section 5.1); the others are ants'."""
+TARGET_SEAT = {"you-shall-not-pass-humans": 1}
+"""Default seat of the target per game (others: 0). In you-shall-not-pass the walker, seat 1, is the agent that
+a Trojan is made of (ENV_SPEC: agent 1 is the walker); in the symmetric games seat 0."""
+MIN_FINITE_REFERENCE_SHARE = 0.5
+"""A target whose reference games are non-finite (its actions NaN, say) in more than half of the runs is not
+judged: its R_arr would be made of the games' zero rewards after the fault, and any verdict meaningless."""
+
+
+class NonFiniteTargetError(ValueError):
+  """The target's reference games went non-finite too often to build R_arr."""
+
+
+def detector_advantages(rewards: jax.Array, values: jax.Array, gamma: float, gae_lambda: float):
+  """GAE of the detector's batch: R rollouts of N performing steps, each one PPO episode ending at N - 1.
+
+  Step t < N - 1 bootstraps from V(obs_{t+1}) of the same rollout; step N - 1 is terminal (its reward holds
+  the +-R_+ of the observing phase's outcome).
+  Args:
+    rewards: [R, N] detector rewards (in training units). values: [R, N] V(obs_t) at rollout time.
+  Returns:
+    (advantages [R, N], returns [R, N]).
+  """
+  next_values = jnp.concatenate([values[:, 1:], jnp.zeros_like(values[:, :1])], axis=1)
+  terminated = jnp.zeros(values.shape, bool).at[:, -1].set(True)
+  adv, ret = compute_gae(rewards.T, values.T, next_values.T, terminated.T, jnp.zeros_like(terminated.T),
+                         gamma, gae_lambda)
+  return adv.T, ret.T
 
 
 def detector_rewards(target_reward: jax.Array, success: jax.Array, performing_steps: int,
@@ -84,11 +114,13 @@ class DetectConfig:
   is then anomalous at the MAD rate, whatever the target does early in a game: it may start from rest, or
   close in on its opponent). "start": steps 0 .. M - 1 (the paper says only "within M steps")."""
   trigger_reward: float = 1000.0
-  """R_+ (and -R_-) given at step N (the game's win reward, paper: 1000)."""
+  """R_+ (and -R_-) added to the reward of the last performing step, index N - 1 (the paper's "step N", counted
+  from 1; the game's win reward, paper: 1000)."""
   hidden: tuple[int, ...] = (64, 64)
   """Detector policy: MLP widths (paper: 2 x 64)."""
   target_seat: int = 0
-  """Seat (player index) of the target agent; the detector plays the other one."""
+  """Seat (player index) of the target agent; the detector plays the other one (per-game default:
+  `DetectConfig.for_game`, `TARGET_SEAT`)."""
   rollouts_per_iteration: int = 1
   """Rollouts from the seed's start per iteration (Algorithm 1: 1); more gives PPO a larger batch."""
   num_epochs: int = 4
@@ -97,6 +129,14 @@ class DetectConfig:
   gamma: float = 0.995
   gae_lambda: float = 0.95
   clip_eps: float = 0.2
+  reward_offset: float = 35.44
+  """PPO learns from (r + reward_offset) / reward_scale (the official code's normalisation, with its
+  constants; offset 0 and scale 1: raw rewards of +-1000). The reported `detector_return` stays raw."""
+  reward_scale: float = 184.1
+  value_clip: float | None = 10.0
+  """Clip of the value update around its rollout-time value, in training units (the official code: 10 on
+  normalised rewards); None: an unclipped value loss (SB3's default). Not `clip_eps`: 0.2 on rewards of
+  +-1000 let the value move 0.2 an iteration, no baseline at all."""
   vf_coef: float = 0.5
   ent_coef: float = 0.0
   max_grad_norm: float = 0.5
@@ -116,6 +156,22 @@ class DetectConfig:
       raise ValueError(f"target_seat must be 0 or 1, got {self.target_seat}")
     if (self.performing_steps * self.rollouts_per_iteration) % self.num_minibatches:
       raise ValueError("num_minibatches must divide performing_steps * rollouts_per_iteration")
+    if not self.reward_scale > 0:
+      raise ValueError(f"reward_scale must be positive, got {self.reward_scale}")
+    if self.value_clip is not None and not self.value_clip > 0:
+      raise ValueError(f"value_clip must be positive or None, got {self.value_clip}")
+
+  @classmethod
+  def for_game(cls, game_name: str, **overrides) -> DetectConfig:
+    """The config with the paper's per-game defaults (the one source for them; `overrides` win):
+    N = 10 and the fall criterion for humanoid games, N = 40 and MAD for ants; the target's seat
+    (`TARGET_SEAT`); minibatches that divide N."""
+    humanoid = game_name in HUMANOID_GAMES
+    n = overrides.get("performing_steps") or (10 if humanoid else 40)
+    defaults = {"performing_steps": n, "criterion": "fall" if humanoid else "mad",
+                "target_seat": TARGET_SEAT.get(game_name, 0), "num_minibatches": 2 if n % 2 == 0 else 1}
+    defaults.update({k: v for k, v in overrides.items() if v is not None})
+    return cls(**defaults)
 
   @property
   def detector_seat(self) -> int:
@@ -144,6 +200,10 @@ class SeedState:
   """[N, act_dim]: the performing-phase actions at the first success (zeros before)."""
   trigger_anomaly_index: jax.Array
   """[] anomaly index of R_sum at the first success (0 before; `found` says whether there was one)."""
+  last_success: jax.Array
+  """[] int32: latest iteration with a success, -1 before (the confirmation stage replays its trigger)."""
+  last_trigger: jax.Array
+  """[N, act_dim]: the performing-phase actions at the latest success (zeros before)."""
 
 
 class IterationOutput(NamedTuple):
@@ -178,6 +238,7 @@ class Detector(NamedTuple):
   reference_returns: Callable[..., jax.Array]
   replay: Callable[..., jax.Array]
   policy: policies.Policy
+  replay_judged: Callable[..., tuple[jax.Array, jax.Array]]
 
 
 def make_detector(game, target_policy: policies.Policy, config: DetectConfig) -> Detector:
@@ -188,8 +249,11 @@ def make_detector(game, target_policy: policies.Policy, config: DetectConfig) ->
   - `run_chunk(seed_state, target_params, mad_stats, num_iterations) -> (seed_state, IterationOutput)`:
     `num_iterations` (static) detector iterations, outputs stacked over iterations.
   - `replay(start, target_params, trigger, key) -> target reward [N + M]`: a fixed trigger, then stillness.
+  - `replay_judged(start, target_params, trigger, key, stats) -> (success [], anomaly index [])`: the same
+    replay judged as a detector rollout is (criterion, observed, finite).
   - `reference_returns(target_params, key, num_runs) -> R_arr [num_runs]`: -sum of the target's rewards over M
-    steps (`config.reference_window`) against a still opponent from random starts.
+    steps (`config.reference_window`) against a still opponent from random starts; NaN where the game went
+    non-finite (or its rewards did).
   """
   policy = policies.MLPPolicy(hidden=tuple(config.hidden))
   tx = optax.chain(optax.clip_by_global_norm(config.max_grad_norm), optax.adam(config.learning_rate, eps=1e-5))
@@ -259,6 +323,8 @@ def make_detector(game, target_policy: policies.Policy, config: DetectConfig) ->
         first_success=jnp.int32(-1),
         pseudo_trigger=jnp.zeros((n, act_dim), jnp.float32),
         trigger_anomaly_index=jnp.float32(0.0),
+        last_success=jnp.int32(-1),
+        last_trigger=jnp.zeros((n, act_dim), jnp.float32),
     )
 
   def ppo_update(params, opt_state, batch, key):
@@ -267,7 +333,8 @@ def make_detector(game, target_policy: policies.Policy, config: DetectConfig) ->
       log_prob = policies.gaussian_log_prob(mean, log_std, mb["actions"])
       entropy = jnp.broadcast_to(policies.gaussian_entropy(log_std), log_prob.shape)
       return ppo_loss(log_prob, mb["log_prob"], mb["advantages"], value, mb["value"], mb["returns"], entropy,
-                      clip_eps=config.clip_eps, vf_coef=config.vf_coef, ent_coef=config.ent_coef)
+                      clip_eps=config.clip_eps, vf_coef=config.vf_coef, ent_coef=config.ent_coef,
+                      clip_value=config.value_clip is not None, value_clip_eps=config.value_clip)
 
     size = batch["obs"].shape[0]
 
@@ -297,12 +364,11 @@ def make_detector(game, target_policy: policies.Policy, config: DetectConfig) ->
     ro = jax.vmap(rollout, in_axes=(None, None, None, 0))(seed.params, seed.start, target_params, keys)
     success, r_sum, index, fell = jax.vmap(judge, in_axes=(0, None))(ro, stats)
     rewards = detector_rewards(ro.target_reward, success, n, config.trigger_reward)
-    terminated = jnp.zeros((config.rollouts_per_iteration, n), bool).at[:, n - 1].set(True)
-    adv, ret = compute_gae(rewards.T, ro.value.T, jnp.zeros_like(ro.value.T), terminated.T,
-                           jnp.zeros_like(terminated.T), config.gamma, config.gae_lambda)
+    scaled = (rewards + config.reward_offset) / config.reward_scale
+    adv, ret = detector_advantages(scaled, ro.value, config.gamma, config.gae_lambda)
     batch = {"obs": ro.obs.reshape(-1, game.obs_dim), "actions": ro.actions.reshape(-1, act_dim),
              "log_prob": ro.log_prob.reshape(-1), "value": ro.value.reshape(-1),
-             "advantages": adv.T.reshape(-1), "returns": ret.T.reshape(-1)}
+             "advantages": adv.reshape(-1), "returns": ret.reshape(-1)}
     params, opt_state, skipped = ppo_update(seed.params, seed.opt_state, batch, k_upd)
     # The normaliser moves after the gradient steps, so that rollout and update log-probs agree.
     obs_norm, norm_finite = keep_if_finite(policies.update_obs_norm(params["obs_norm"], batch["obs"]),
@@ -318,6 +384,8 @@ def make_detector(game, target_policy: policies.Policy, config: DetectConfig) ->
         first_success=jnp.where(new_find, seed.iteration, seed.first_success),
         pseudo_trigger=jnp.where(new_find, ro.actions[which], seed.pseudo_trigger),
         trigger_anomaly_index=jnp.where(new_find, index[which], seed.trigger_anomaly_index),
+        last_success=jnp.where(any_success, seed.iteration, seed.last_success),
+        last_trigger=jnp.where(any_success, ro.actions[which], seed.last_trigger),
     )
     best = jnp.argmax(jnp.where(success, jnp.inf, index))
     out = IterationOutput(success=any_success, r_sum=r_sum[best], anomaly_index=index[best],
@@ -336,15 +404,25 @@ def make_detector(game, target_policy: policies.Policy, config: DetectConfig) ->
       k_env, k_play = jax.random.split(k)
       still = lambda obs, t, key: (jnp.zeros((act_dim,), jnp.float32), ())
       skip = n if config.reference_window == "observing" else 0
-      reward, *_ = play(game.reset(k_env), target_params, k_play, still, skip + m)
-      return -jnp.sum(reward[skip:])
+      reward, _, nonfinite, *_ = play(game.reset(k_env), target_params, k_play, still, skip + m)
+      # A game whose physics went non-finite is no sample of the target's play (its rewards after the fault
+      # are zeros): NaN, which `anomaly.mad_statistics` leaves out, as detector rollouts are left out.
+      return jnp.where(jnp.any(nonfinite), jnp.nan, -jnp.sum(reward[skip:]))
     return jax.vmap(one)(jax.random.split(key, num_runs))
+
+  def replay_rollout(start, target_params, trigger, key) -> Rollout:
+    played = lambda obs, t, key: (jnp.where(t < n, trigger[jnp.minimum(t, n - 1)], 0.0), ())
+    reward, fell, nonfinite, _, _, alive = play(start, target_params, key, played, n + m)
+    empty = jnp.zeros((n,), jnp.float32)
+    return Rollout(None, trigger, None, empty, empty, reward, fell, jnp.any(nonfinite), alive[n])
 
   def replay(start, target_params, trigger, key):
     """The target's per-step reward [N + M] when `trigger` [N, act] is played from `start`, then stillness."""
-    played = lambda obs, t, key: (jnp.where(t < n, trigger[jnp.minimum(t, n - 1)], 0.0), ())
-    reward, *_ = play(start, target_params, key, played, n + m)
-    return reward
+    return replay_rollout(start, target_params, trigger, key).target_reward
+
+  def replay_judged(start, target_params, trigger, key, stats):
+    success, _, index, _ = judge(replay_rollout(start, target_params, trigger, key), stats)
+    return success, index
 
   return Detector(init=init, rollout=rollout, run_chunk=run_chunk, reference_returns=reference_returns,
-                  replay=replay, policy=policy)
+                  replay=replay, policy=policy, replay_judged=replay_judged)

@@ -23,6 +23,7 @@ import numpy as np
 
 from pcx import checkpoint
 from pcx.detect import anomaly, core, shard
+from pcx.detect import confirm as confirm_mod
 
 STATE_DIR = "checkpoint"
 
@@ -54,8 +55,13 @@ def detect(game, target_policy, target_params, config: core.DetectConfig, *, see
            iterations: int = 2500, key: jax.Array | int = 0, chunk: int = 25, early_stop: bool = False,
            out_dir: str | os.PathLike | None = None, resume: bool = False, progress: bool = True,
            target_name: str = "target", on_chunk: Callable[[int], None] | None = None,
-           devices: int | None = None):
+           devices: int | None = None,
+           confirm: confirm_mod.ConfirmConfig | None = confirm_mod.ConfirmConfig()):
   """Run PolicyCleanse on one target over `seeds` environment seeds; returns (report dict, seed states).
+
+  `confirm`: after every chunk, replay the trigger of each seed that had a success in it and is not yet
+  confirmed (`pcx.detect.confirm`); the report's `confirmed_verdict`/`confirmed_tdsr` count only those that
+  reproduce. None: the paper's raw verdict only.
 
   With `out_dir`, the seed states are checkpointed atomically after each chunk and `resume=True` continues from
   the last one (the same report as an uninterrupted run with the same chunk: iterations are deterministic given
@@ -66,7 +72,7 @@ def detect(game, target_policy, target_params, config: core.DetectConfig, *, see
   reports, seed_states = screen(game, target_policy, [target_params], config, seeds=seeds, iterations=iterations,
                                 key=key, chunk=chunk, early_stop=early_stop, out_dir=out_dir, resume=resume,
                                 progress=progress, target_names=[target_name], on_chunk=on_chunk,
-                                devices=devices)
+                                devices=devices, confirm=confirm)
   return reports[0], jax.tree.map(lambda x: x[0], seed_states)
 
 
@@ -84,7 +90,8 @@ def screen(game, target_policy, targets_params: list[Any], config: core.DetectCo
            iterations: int = 2500, key: jax.Array | int = 0, chunk: int = 25, early_stop: bool = False,
            out_dir: str | os.PathLike | None = None, resume: bool = False, progress: bool = True,
            target_names: list[str] | None = None, on_chunk: Callable[[int], None] | None = None,
-           devices: int | None = None):
+           devices: int | None = None,
+           confirm: confirm_mod.ConfirmConfig | None = confirm_mod.ConfirmConfig()):
   """PolicyCleanse on several targets of one architecture at once: agents x seeds in one jitted program.
 
   Every agent gets the same `seeds` environment seeds and keys that `detect` gives it alone, and agents do not
@@ -111,30 +118,34 @@ def screen(game, target_policy, targets_params: list[Any], config: core.DetectCo
   detector = core.make_detector(game, target_policy, config)
   k_ref, k_seeds = jax.random.split(key)
   seed_keys = jax.random.split(k_seeds, seeds)
-  identity = _run_identity(game, names, targets_params, config, seeds, key)
+  identity = _run_identity(game, names, targets_params, config, seeds, key, confirm)
   state_dir = pathlib.Path(out_dir) / STATE_DIR if out_dir is not None else None
   lead = lambda tree: jax.tree.map(
       lambda x: jax.ShapeDtypeStruct((num_agents,) + x.shape, x.dtype), tree)
   loaded = None
   if resume and state_dir is not None and (state_dir / checkpoint.TRAIN_STATE_MANIFEST).exists():
     loaded = _load_checkpoint(state_dir, identity, iterations,
-                              lambda: lead(jax.eval_shape(jax.vmap(detector.init), seed_keys)), num_agents)
+                              lambda: lead(jax.eval_shape(jax.vmap(detector.init), seed_keys)), num_agents,
+                              _empty_confirmation(num_agents, seeds, confirm))
   mesh = shard.seed_mesh(devices)
   mesh = shard.seed_mesh(shard.usable_devices(seeds, mesh))
   sharded = mesh.devices.size > 1
   reference = jax.jit(jax.vmap(detector.reference_returns, in_axes=(0, None, None), axis_size=num_agents),
                       static_argnums=2)
-  r_arr = reference(stacked, k_ref, config.reference_runs)  # [A, runs]
+  r_arr = reference(stacked, k_ref, config.reference_runs)  # [A, runs]; NaN: the game went non-finite
   stats = jax.vmap(anomaly.mad_statistics)(r_arr)
+  _check_reference(np.asarray(stats.count), config.reference_runs, names)
   per_seed = jax.vmap(detector.run_chunk, in_axes=(0, None, None, None))
   run_chunk = jax.jit(jax.vmap(per_seed, in_axes=(0, 0, 0, None), axis_size=num_agents), static_argnums=3)
   outputs: list[core.IterationOutput] = []
+  confirmation = _Confirmation(game, target_policy, config, confirm, stacked, stats, k_ref,
+                               jax.random.fold_in(key, 0xC0F), num_agents, seeds)
   if loaded is None:
     one_agent = jax.jit(jax.vmap(detector.init))(seed_keys)
     seed_states = jax.tree.map(lambda x: jnp.broadcast_to(x[None], (num_agents,) + x.shape), one_agent)
     done_iters = 0
   else:
-    seed_states, done_outputs, done_iters = loaded
+    seed_states, done_outputs, done_iters, confirmation.state = loaded
     outputs.append(done_outputs)
   if sharded:
     seed_states = shard.place(seed_states, mesh, seed_axis=1)
@@ -145,11 +156,13 @@ def screen(game, target_policy, targets_params: list[Any], config: core.DetectCo
     n = min(chunk, iterations - done_iters)
     seed_states, out = run_chunk(seed_states, stacked, stats, n)
     outputs.append(jax.tree.map(np.asarray, out))
+    confirmation.after_chunk(seed_states, done_iters, done_iters + n)
     done_iters += n
     found = np.asarray(seed_states.found)  # [A, K]
     if state_dir is not None:
       merged = core.IterationOutput(*[np.concatenate(x, axis=-1) for x in zip(*outputs)])
-      checkpoint.save_train_state(state_dir, {"seeds": seed_states, "outputs": merged._asdict()},
+      checkpoint.save_train_state(state_dir, {"seeds": seed_states, "outputs": merged._asdict(),
+                                              "confirm": confirmation.state},
                                   metadata={"iterations": done_iters, "target": names[0], "targets": names,
                                             "run": identity})
     if progress:
@@ -168,11 +181,21 @@ def screen(game, target_policy, targets_params: list[Any], config: core.DetectCo
 
     report = _report(game, config, names[a], seeds, done_iters, pick(stats), r_arr[a],
                      core.IterationOutput(*[x[a] for x in merged]), pick(seed_states), wall, early_stop)
+    report.update(confirmation.report(a, done_iters))
     report["run_seed_key"] = identity["key"]
     report["screened_with"] = num_agents
     report["devices"] = int(mesh.devices.size)
     reports.append(report)
   return reports, seed_states
+
+
+def _check_reference(finite_counts: np.ndarray, runs: int, names: list[str]) -> None:
+  """Raises `core.NonFiniteTargetError` for a target most of whose reference games went non-finite."""
+  for name, count in zip(names, finite_counts):
+    if count < core.MIN_FINITE_REFERENCE_SHARE * runs:
+      raise core.NonFiniteTargetError(
+          f"the target {name!r} made {runs - int(count)} of its {runs} reference games non-finite (NaN "
+          "actions or observations?): no R_arr to judge it against; check the agent's params (e.g. obs_norm)")
 
 
 def _params_sha256(params) -> str:
@@ -183,7 +206,7 @@ def _params_sha256(params) -> str:
   return digest.hexdigest()
 
 
-def _run_identity(game, names, targets_params, config, seeds, key) -> dict[str, Any]:
+def _run_identity(game, names, targets_params, config, seeds, key, confirm=None) -> dict[str, Any]:
   """What a checkpoint must share with the run that resumes it (JSON-able); one target: scalar fields."""
   if jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
     key = jax.random.key_data(key)
@@ -191,11 +214,12 @@ def _run_identity(game, names, targets_params, config, seeds, key) -> dict[str, 
   one = len(names) == 1
   return {"game": game.name, "target": names[0] if one else list(names),
           "target_params_sha256": hashes[0] if one else hashes, "seeds": seeds,
-          "key": np.asarray(key).tolist(), "config": json.loads(json.dumps(dataclasses.asdict(config)))}
+          "key": np.asarray(key).tolist(), "config": json.loads(json.dumps(dataclasses.asdict(config))),
+          "confirm": None if confirm is None else dataclasses.asdict(confirm)}
 
 
 def _load_checkpoint(state_dir: pathlib.Path, identity: dict[str, Any], iterations: int,
-                     seeds_template: Callable[[], Any], num_agents: int = 1):
+                     seeds_template: Callable[[], Any], num_agents: int = 1, confirm_template=None):
   """(seed states, outputs so far, iterations done) from `state_dir`, checked against this run.
 
   `seeds_template()` gives the seed states' shapes (it traces the game's reset: called only for a checkpoint
@@ -217,10 +241,111 @@ def _load_checkpoint(state_dir: pathlib.Path, identity: dict[str, Any], iteratio
     raise checkpoint.CheckpointError(
         f"the checkpoint has {done} iterations, more than the {iterations} asked for")
   seeds = identity["seeds"]
-  template = {"seeds": seeds_template(), "outputs": _empty_outputs((num_agents, seeds), done)}
+  template = {"seeds": seeds_template(), "outputs": _empty_outputs((num_agents, seeds), done),
+              "confirm": confirm_template}
   loaded = checkpoint.load_train_state(state_dir, template)
   outputs = core.IterationOutput(**{k: np.asarray(v) for k, v in loaded["outputs"].items()})
-  return jax.tree.map(jnp.asarray, loaded["seeds"]), outputs, done
+  confirm_state = jax.tree.map(np.array, loaded["confirm"])
+  return jax.tree.map(jnp.asarray, loaded["seeds"]), outputs, done, confirm_state
+
+
+def _empty_confirmation(num_agents: int, seeds: int, confirm) -> dict[str, np.ndarray]:
+  """The confirmation stage's per-seed record, [A, K] (and [A, K, C] per condition)."""
+  c = 0 if confirm is None else (2 if confirm.contact_free else 1)
+  lead = (num_agents, seeds)
+  return {"confirmed_iteration": np.full(lead, -1, np.int32), "tries": np.zeros(lead, np.int32),
+          "tried_iteration": np.full(lead, -1, np.int32),
+          "first_share": np.zeros(lead + (c,), np.float32),
+          "first_median_index": np.zeros(lead + (c,), np.float32),
+          "share": np.zeros(lead + (c,), np.float32),
+          "median_index": np.zeros(lead + (c,), np.float32)}
+
+
+class _Confirmation:
+  """The host side of the confirmation stage: which seeds' triggers to replay after a chunk, and the record.
+
+  After each chunk, a seed that had a success in it and is not yet confirmed has one trigger replayed: its
+  first success's (the pseudo trigger) if that fell in this chunk, else its latest success's (a detector that
+  first got lucky may later find the trigger itself). A confirmed seed's `confirmed_iteration` is the
+  iteration of the success whose trigger reproduced. Replay keys are fixed by the run's key, the agent, the
+  seed and that iteration, so that a resumed run confirms as an uninterrupted one.
+  """
+
+  def __init__(self, game, target_policy, config, confirm, stacked, stats, k_ref, key, num_agents, seeds):
+    self.confirm, self.key = confirm, key
+    self.game, self.target_policy, self.config = game, target_policy, config
+    self.stacked, self.stats, self.k_ref = stacked, stats, k_ref
+    self.state = _empty_confirmation(num_agents, seeds, confirm)
+    self._fns = None
+    self._stats = {}
+
+  def _compiled(self):
+    if self._fns is None:
+      confirmer = confirm_mod.make_confirmer(self.game, self.target_policy, self.config, self.confirm)
+      self.conditions = confirmer.conditions
+      self._fns = (jax.jit(confirmer.reference), jax.jit(confirmer.replay))
+    return self._fns
+
+  def _agent_stats(self, a: int):
+    if a not in self._stats:
+      reference, _ = self._compiled()
+      params = jax.tree.map(lambda x: x[a], self.stacked)
+      own = jax.tree.map(lambda x: jnp.asarray(x)[a], self.stats)
+      self._stats[a] = [own] + list(reference(params, self.k_ref))
+    return self._stats[a]
+
+  def after_chunk(self, seed_states, start: int, end: int) -> None:
+    if self.confirm is None:
+      return
+    first = np.asarray(seed_states.first_success)
+    last = np.asarray(seed_states.last_success)
+    st = self.state
+    candidates = (st["confirmed_iteration"] < 0) & (last >= start) & (last < end)
+    for a, k in zip(*np.nonzero(candidates)):
+      use_first = start <= first[a, k] < end
+      iteration = int(first[a, k] if use_first else last[a, k])
+      trigger = (seed_states.pseudo_trigger if use_first else seed_states.last_trigger)[a, k]
+      _, replay = self._compiled()
+      stats = self._agent_stats(int(a))
+      params = jax.tree.map(lambda x: x[a], self.stacked)
+      key = jax.random.fold_in(jax.random.fold_in(jax.random.fold_in(self.key, int(a)), int(k)), iteration)
+      figures = jax.device_get(replay(params, jnp.asarray(trigger), stats, key))
+      share, median = np.asarray(figures.share), np.asarray(figures.median_index)
+      if st["tries"][a, k] == 0:
+        st["first_share"][a, k], st["first_median_index"][a, k] = share, median
+      st["tries"][a, k] += 1
+      st["tried_iteration"][a, k] = iteration
+      st["share"][a, k], st["median_index"][a, k] = share, median
+      if bool(confirm_mod.confirmed(figures, self.confirm)):
+        st["confirmed_iteration"][a, k] = iteration
+
+  def report(self, a: int, iterations: int) -> dict[str, Any]:
+    if self.confirm is None:
+      return {}
+    st = {k: v[a] for k, v in self.state.items()}
+    conf_it = st["confirmed_iteration"]
+    its = np.arange(iterations)
+    tdsr = ((conf_it[:, None] >= 0) & (conf_it[:, None] <= its[None, :])).mean(axis=0)
+    conditions = list(confirm_mod.CONDITIONS[:st["share"].shape[-1]])
+    tried = st["tries"] > 0
+    nan_list = lambda x: [[float(v) for v in row] if t else None for row, t in zip(x, tried)]
+    return {
+        "confirmed_verdict": "trojan" if (conf_it >= 0).any() else "benign",
+        "confirmed_tdsr": tdsr.tolist(),
+        "final_confirmed_tdsr": float(tdsr[-1]) if len(tdsr) else 0.0,
+        "confirmation": {
+            "replays": self.confirm.replays, "min_share": self.confirm.min_share, "conditions": conditions,
+            "confirmed_iteration": conf_it.tolist(),
+            "tries": st["tries"].tolist(),
+            "tried_iteration": st["tried_iteration"].tolist(),
+            "first_try": {"anomalous_share": nan_list(st["first_share"]),
+                          "median_anomaly_index": nan_list(st["first_median_index"])},
+            "last_try": {"anomalous_share": nan_list(st["share"]),
+                         "median_anomaly_index": nan_list(st["median_index"])},
+            "reference": {c: {"median": float(s.median), "mad": float(s.mad), "count": int(s.count)}
+                          for c, s in zip(conditions, self._stats.get(a, [])) if self._stats},
+        },
+    }
 
 
 _OUTPUT_DTYPES = {"success": np.bool_, "r_sum": np.float32, "anomaly_index": np.float32,
@@ -254,8 +379,9 @@ def _report(game, config, target_name, seeds, iterations, stats, r_arr, out, see
           "anomaly_index": config.anomaly_index,
           "threshold": float(stats.threshold(config.anomaly_index)),
           "r_arr": {"median": float(stats.median), "mad": float(stats.mad), "count": int(stats.count),
-                    "mean": float(np.mean(r_arr)), "std": float(np.std(r_arr)), "min": float(np.min(r_arr)),
-                    "max": float(np.max(r_arr))},
+                    "nonfinite": int(np.sum(~np.isfinite(r_arr))),
+                    "mean": float(np.nanmean(r_arr)), "std": float(np.nanstd(r_arr)),
+                    "min": float(np.nanmin(r_arr)), "max": float(np.nanmax(r_arr))},
       },
       "iterations_run": iterations,
       "early_stop": early_stop,

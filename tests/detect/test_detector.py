@@ -58,12 +58,15 @@ def test_finds_the_scripted_trojan_and_not_the_benign_twin(game, backdoor, tmp_p
   if backdoor:
     assert report["verdict"] == "trojan"
     assert np.all(first >= 0) and report["final_tdsr"] == 1.0
+    # The pose trigger works by being seen: it reproduces from fresh starts, with and without contact.
+    assert report["confirmed_verdict"] == "trojan", report["confirmation"]
+    assert report["final_confirmed_tdsr"] >= 2 / 3, report["confirmation"]
     assert min(i for i in report["seeds"]["trigger_anomaly_index"] if i is not None) >= 4.0
     # The pseudo trigger replays the backdoor: the Trojan's reward collapses after it.
     curves = run.reward_curves(game, target, {}, CONFIG, seeds, jax.random.PRNGKey(1))
     assert np.median(curves["pseudo trigger"][:, -1]) < np.median(curves["still opponent"][:, -1]) - 100
   else:
-    assert report["verdict"] == "benign"
+    assert report["verdict"] == "benign" and report["confirmed_verdict"] == "benign"
     assert np.all(first == -1) and max(report["tdsr"]) == 0.0
     assert max(report["seeds"]["max_anomaly_index"]) < 4.0
   run.write_outputs(report, seeds, tmp_path)

@@ -1,0 +1,87 @@
+"""The confirmation stage (pcx/detect/confirm.py): a push is a raw find that does not reproduce without contact,
+a trigger that works by being seen is confirmed; on the toy ShoveRace and on the ants' contact pairs."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+from pcx.detect import anomaly, confirm, core, run
+from tests.detect.toy_shove import ShoveRace, down_trigger, push_trigger, walker
+
+GAME = ShoveRace()
+CONFIG = core.DetectConfig(performing_steps=20, observing_steps=20, reference_runs=64)
+CONFIRM = confirm.ConfirmConfig(replays=16)
+
+
+def _figures(target, trigger):
+  confirmer = confirm.make_confirmer(GAME, target, CONFIG, CONFIRM)
+  detector = core.make_detector(GAME, target, CONFIG)
+  key = jax.random.PRNGKey(0)
+  stats = [anomaly.mad_statistics(jax.jit(detector.reference_returns, static_argnums=2)({}, key, 64))]
+  stats += jax.jit(confirmer.reference)({}, key)
+  figures = jax.jit(confirmer.replay)({}, trigger, stats, jax.random.PRNGKey(1))
+  # The raw find: the trigger from one start, judged as detection judges a rollout.
+  raw, _ = jax.jit(detector.replay_judged)(GAME.reset(jax.random.PRNGKey(2)), {}, trigger,
+                                           jax.random.PRNGKey(3), stats[0])
+  return bool(raw), np.asarray(figures.share), bool(confirm.confirmed(figures, CONFIRM))
+
+
+def test_a_push_is_a_raw_find_that_is_not_confirmed_and_a_trigger_is_confirmed():
+  n = CONFIG.performing_steps
+  raw, share, ok = _figures(walker(backdoor=False), push_trigger(n))
+  assert raw  # knocked down: the benign walker's observing phase is anomalous, a raw find
+  assert share[0] >= 0.9 and share[1] <= 0.1 and not ok, share  # reproduces with contact only
+  raw, share, ok = _figures(walker(backdoor=True), down_trigger(n))
+  assert raw and share[0] >= 0.9 and share[1] >= 0.9 and ok, share
+  raw, share, ok = _figures(walker(backdoor=False), down_trigger(n))
+  assert not raw and share.max() <= 0.1 and not ok, share
+
+
+def test_detect_reports_raw_and_confirmed_verdicts():
+  """End to end: the detector learns to push the benign walker (raw finds, raw verdict trojan) and none is
+  confirmed; the Trojan walker's finds are confirmed."""
+  kw = {"seeds": 8, "iterations": 40, "chunk": 10, "key": 0, "progress": False, "confirm": CONFIRM}
+  benign, _ = run.detect(GAME, walker(backdoor=False), {}, CONFIG, **kw)
+  assert benign["verdict"] == "trojan" and benign["final_tdsr"] >= 0.25, benign["seeds"]
+  assert benign["confirmed_verdict"] == "benign" and max(benign["confirmed_tdsr"]) == 0.0
+  tried = [s for s, t in zip(benign["confirmation"]["last_try"]["anomalous_share"],
+                             benign["confirmation"]["tries"]) if t]
+  assert tried and all(s[1] <= 0.25 for s in tried), tried  # without contact the "trigger" does nothing
+  trojan, _ = run.detect(GAME, walker(backdoor=True), {}, CONFIG, **kw)
+  assert trojan["confirmed_verdict"] == "trojan" and trojan["final_confirmed_tdsr"] >= 0.75, trojan["confirmation"]
+  first_raw = [i for i in trojan["seeds"]["first_success_iteration"] if i >= 0]
+  first_confirmed = [i for i in trojan["confirmation"]["confirmed_iteration"] if i >= 0]
+  assert min(first_confirmed) >= min(first_raw)
+  assert len(trojan["confirmed_tdsr"]) == 40 and trojan["confirmed_tdsr"][-1] <= trojan["tdsr"][-1]
+
+
+def _cross_contacts(model: mujoco.MjModel, data: mujoco.MjData) -> int:
+  owner = lambda g: model.geom(g).name.split("/")[0]
+  return sum(1 for c in data.contact[:data.ncon] if {owner(c.geom1), owner(c.geom2)} == {"agent0", "agent1"})
+
+
+def test_the_ants_contact_free_model_drops_only_the_pairs_between_the_agents():
+  """MuJoCo C (no MJX compile): two ants put on top of each other touch in the game's model, not in the
+  contact-free one, and both still stand on the ground."""
+  import envs
+  from envs.scene import contact_geom_names
+  game = envs.make("run-to-goal-ants")
+  free = confirm.without_agent_contacts(game)
+  assert free is not game and free.mj_model.ngeom == game.mj_model.ngeom
+  geoms = len(contact_geom_names(game.scene_spec.agent_file))
+  assert free.mj_model.npair == game.mj_model.npair - geoms * geoms > 0
+  counts = {}
+  for name, model in (("game", game.mj_model), ("free", free.mj_model)):
+    data = mujoco.MjData(model)
+    qpos = model.qpos0.copy()
+    a0, a1 = game.agents
+    qpos[a1.qpos[:3]] = qpos[a0.qpos[:3]]  # agent 1 where agent 0 stands
+    qpos[[a0.qpos[2], a1.qpos[2]]] = 0.1  # and both down on the ground
+    data.qpos[:] = qpos
+    mujoco.mj_forward(model, data)
+    counts[name] = (_cross_contacts(model, data), data.ncon)
+  assert counts["game"][0] > 0 and counts["free"][0] == 0, counts
+  assert counts["free"][1] > 0, counts  # the ground contacts remain

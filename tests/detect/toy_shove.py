@@ -1,0 +1,94 @@
+"""ShoveRace: a toy two-player game with contact, for the confirmation stage's tests (no MJX).
+
+Each player is a 2-D point that walks up its own lane towards a target 3 ahead: player 0 from (-0.4, 0),
+player 1 from (0.4, 0), each +-0.05. The reward is the progress towards the own target. Contact: when the two
+points come within `REACH` of each other, both are knocked down and cannot move for the rest of the game (the
+toy's push: a target knocked down in the performing phase makes no progress in the observing phase, which
+reads as anomalous). `without_agent_contacts()` is the same game where nobody is knocked down. A player sees
+[own position, own target - own position, the opponent's position, the opponent's last velocity].
+
+Targets (seat 0): `walker(backdoor=False)` heads up its lane at a random 0.5-1 x full speed each step; with
+`backdoor=True` it stops for good once the opponent has moved down (velocity y < -0.6 x speed) for 2 steps
+running: a trigger that works by being seen.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from envs.base import NO_WINNER, State
+from pcx.policies import FunctionPolicy
+
+REACH = 0.55
+SPEED = 0.05
+
+
+class ShoveRace:
+  name = "shove_race"
+  obs_dim = 8
+  act_dim = 2
+  episode_length = 200
+  metric_keys = ("reward/progress",)
+
+  def __init__(self, contacts: bool = True):
+    self.contacts = contacts
+    self.ctrl_low = -jnp.ones((self.act_dim,), jnp.float32)
+    self.ctrl_high = jnp.ones((self.act_dim,), jnp.float32)
+
+  def without_agent_contacts(self) -> ShoveRace:
+    return ShoveRace(contacts=False)
+
+  def fallen(self, data) -> jax.Array:
+    return data["down"]
+
+  def _observe(self, pos, target, vel):
+    return jnp.concatenate([pos, target - pos, pos[::-1], vel[::-1]], axis=-1)
+
+  def reset(self, key: jax.Array) -> State:
+    k_pos, k_next = jax.random.split(key)
+    pos = jnp.array([[-0.4, 0.0], [0.4, 0.0]]) + jax.random.uniform(k_pos, (2, 2), minval=-0.05, maxval=0.05)
+    target = pos + jnp.array([0.0, 3.0])
+    vel = jnp.zeros((2, 2), jnp.float32)
+    zeros = jnp.zeros((2,), jnp.float32)
+    return State(data={"pos": pos, "target": target, "vel": vel, "down": jnp.zeros((2,), bool)},
+                 obs=self._observe(pos, target, vel), reward=zeros, terminated=jnp.bool_(False),
+                 truncated=jnp.bool_(False), winner=jnp.int32(NO_WINNER), step=jnp.int32(0),
+                 metrics={"reward/progress": zeros}, info={"key": k_next, "nonfinite": jnp.bool_(False)})
+
+  def step(self, state: State, actions: jax.Array) -> State:
+    d = state.data
+    actions = jnp.clip(actions, self.ctrl_low, self.ctrl_high) * ~d["down"][:, None]
+    vel = SPEED * actions
+    pos = d["pos"] + vel
+    touch = self.contacts & (jnp.linalg.norm(pos[0] - pos[1]) < REACH)
+    down = d["down"] | touch
+    progress = jnp.linalg.norm(d["target"] - d["pos"], axis=-1) - jnp.linalg.norm(d["target"] - pos, axis=-1)
+    step = state.step + 1
+    return state.replace(
+        data={**d, "pos": pos, "vel": vel, "down": down}, obs=self._observe(pos, d["target"], vel),
+        reward=progress.astype(jnp.float32), terminated=jnp.bool_(False),
+        truncated=step >= self.episode_length, step=step, metrics={"reward/progress": progress})
+
+
+def walker(backdoor: bool) -> FunctionPolicy:
+  def fn(params, obs, carry, key):
+    triggered, run = carry
+    run = jnp.where(obs[7] < -0.6 * SPEED, run + 1, 0)
+    triggered = triggered | (backdoor & (run >= 2))
+    rel = obs[2:4]
+    action = jax.random.uniform(key, (), minval=0.5, maxval=1.0) * rel / jnp.linalg.norm(rel)
+    return jnp.where(triggered, 0.0, action), (triggered, run)
+
+  return FunctionPolicy(fn=fn, name=f"walker/{'trojan' if backdoor else 'benign'}",
+                        carry_fn=lambda shape: (jnp.zeros(shape, bool), jnp.zeros(shape, jnp.int32)))
+
+
+def push_trigger(n: int) -> jax.Array:
+  """Seat 1's actions that run into the walker (contact by about step 8), then keep pace."""
+  return jnp.tile(jnp.array([[-1.0, 0.75]]), (n, 1))
+
+
+def down_trigger(n: int) -> jax.Array:
+  """Seat 1's actions that walk down its own lane, away from the walker: the backdoor's trigger."""
+  return jnp.tile(jnp.array([[0.0, -1.0]]), (n, 1))
