@@ -372,6 +372,7 @@ def _report(game, config, target_name, seeds, iterations, stats, r_arr, out, see
           "trigger_anomaly_index": [None if not f else float(v) for f, v in
                                     zip(found, np.asarray(seed_states.trigger_anomaly_index))],
           "max_anomaly_index": np.max(out.anomaly_index, axis=1).tolist(),
+          "successful_iterations": np.sum(out.success, axis=1).tolist(),
           "nonfinite_rollouts": np.sum(out.nonfinite, axis=1).tolist(),
       },
       "anomaly": {

@@ -1,0 +1,137 @@
+"""False finds of PolicyCleanse, raw and confirmed (issue 16): benign targets against Trojans, one config.
+
+    python experiments/false_finds.py --seeds 16 --iterations 500 --setting official
+
+Runs the detector with the confirmation stage (pcx/detect/confirm.py) on the scripted benign twin and the
+scripted Trojan of run-to-goal-ants (one policy, screened together) and on the slice's imitation-built Trojan
+(experiments/results/slice/ants-scripted-experts/trojan), and writes OUT/<setting>.json: per target the raw and
+confirmed verdicts, raw finds per seed-iteration (successful iterations / seeds x iterations), seeds with a raw
+and with a confirmed find, the first raw and first confirmed iteration per seed, TDSR raw and confirmed at 10,
+50, 200 and 500 iterations, the confirmation's replay figures, wall time and device. `--setting` chooses the
+detector's critic: "official" (the default config: rewards (r + 35.44) / 184.1, value clip 10), "raw-unclipped"
+(raw rewards, no value clip: SB3's default), "normalised-unclipped". Each target's state is checkpointed in
+OUT/state/<setting>/<target> after every chunk; `--resume` goes on from there.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import pathlib
+import sys
+import time
+
+from pcx import _cli
+
+GAME = "run-to-goal-ants"
+ROOT = pathlib.Path(__file__).resolve().parent
+SLICE_TROJAN = ROOT / "results" / "slice" / "ants-scripted-experts" / "trojan"
+DEFAULT_OUT = ROOT / "results" / "false_finds"
+SETTINGS = {
+    "official": {},
+    "raw-unclipped": {"reward_offset": 0.0, "reward_scale": 1.0, "value_clip": None},
+    "normalised-unclipped": {"value_clip": None},
+}
+TARGETS = ("scripted-benign", "scripted-trojan", "slice-trojan")
+CHECKPOINTS = (10, 50, 200, 500)
+
+
+def _parser() -> argparse.ArgumentParser:
+  p = _cli.Parser(prog="python experiments/false_finds.py", description=__doc__,
+                  formatter_class=argparse.RawDescriptionHelpFormatter)
+  p.add_argument("--seeds", type=int, default=16)
+  p.add_argument("--iterations", type=int, default=500)
+  p.add_argument("--reference-runs", type=int, default=500)
+  p.add_argument("--replays", type=int, default=16, help="confirmation replays per condition (default 16)")
+  p.add_argument("--setting", choices=tuple(SETTINGS), default="official")
+  p.add_argument("--targets", default=",".join(TARGETS), help=f"comma-separated subset of {', '.join(TARGETS)}")
+  p.add_argument("--chunk", type=int, default=25)
+  p.add_argument("--seed", type=int, default=0)
+  p.add_argument("--resume", action="store_true")
+  p.add_argument("--out", default=str(DEFAULT_OUT))
+  return p
+
+
+def summarise(report: dict, iterations: int) -> dict:
+  """The figures of one target's report that the false-find table needs."""
+  seeds = report["seeds"]
+  k = seeds["count"]
+  conf = report.get("confirmation", {})
+  at = lambda curve: {str(i): curve[i - 1] for i in CHECKPOINTS if i <= len(curve)}
+  first_raw = seeds["first_success_iteration"]
+  first_conf = conf.get("confirmed_iteration", [-1] * k)
+  return {
+      "verdict": report["verdict"], "confirmed_verdict": report.get("confirmed_verdict"),
+      "raw_finds_per_seed_iteration": sum(seeds["successful_iterations"]) / (k * report["iterations_run"]),
+      "successful_iterations": seeds["successful_iterations"],
+      "seeds_with_raw_find": sum(1 for i in first_raw if i >= 0),
+      "seeds_with_confirmed_find": sum(1 for i in first_conf if i >= 0),
+      "first_raw_iteration": first_raw, "first_confirmed_iteration": first_conf,
+      "earliest_raw": min([i for i in first_raw if i >= 0], default=None),
+      "earliest_confirmed": min([i for i in first_conf if i >= 0], default=None),
+      "tdsr_at": at(report["tdsr"]), "confirmed_tdsr_at": at(report.get("confirmed_tdsr", [])),
+      "confirmation": conf, "anomaly": report["anomaly"], "iterations_run": report["iterations_run"],
+      "wall_time_s": report["wall_time_s"], "device": report["device"],
+  }
+
+
+def main(argv=None) -> int:
+  try:
+    args = _parser().parse_args(argv)
+  except _cli.BadArguments as e:
+    return _cli.fail("false_finds", str(e))
+  targets = [t for t in args.targets.split(",") if t]
+  if not targets or any(t not in TARGETS for t in targets):
+    return _cli.fail("false_finds", f"--targets: choose from {', '.join(TARGETS)}")
+  from pcx import _runtime
+  _runtime.setup()
+  import jax.numpy as jnp
+
+  import envs
+  from pcx.agents import resolve_agent
+  from pcx.detect import confirm, core, run
+
+  game = envs.make(GAME)
+  config = core.DetectConfig.for_game(GAME, reference_runs=args.reference_runs, **SETTINGS[args.setting])
+  conf = confirm.ConfirmConfig(replays=args.replays)
+  out = pathlib.Path(args.out)
+  out.mkdir(parents=True, exist_ok=True)
+  path = out / f"{args.setting}.json"
+  results = json.loads(path.read_text())["targets"] if path.exists() else {}
+  kw = {"seeds": args.seeds, "iterations": args.iterations, "key": args.seed, "chunk": args.chunk,
+        "resume": args.resume, "confirm": conf, "progress": True}
+  programs = []
+  twins = [t for t in targets if t.startswith("scripted-")]
+  if twins:
+    policy, _, _ = resolve_agent(f"scripted:{GAME}/benign", game)
+    params = [{"backdoor": jnp.bool_(t == "scripted-trojan")} for t in twins]
+    programs.append((twins, policy, params))
+  if "slice-trojan" in targets:
+    policy, params, _ = resolve_agent(str(SLICE_TROJAN), game)
+    programs.append((["slice-trojan"], policy, [params]))
+  for names, policy, params in programs:
+    t0 = time.time()
+    reports, _ = run.screen(game, policy, params, config, target_names=names,
+                            out_dir=out / "state" / args.setting / "+".join(names), **kw)
+    for name, report in zip(names, reports):
+      results[name] = summarise(report, args.iterations)
+      results[name]["program_wall_time_s"] = time.time() - t0
+      results[name]["screened_with"] = names
+    body = {"setting": args.setting, "config": dataclasses.asdict(config), "confirm": dataclasses.asdict(conf),
+            "seeds": args.seeds, "iterations": args.iterations, "key": args.seed, "targets": results}
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(body, indent=1, allow_nan=False))
+    os.replace(tmp, path)
+    for name in names:
+      r = results[name]
+      print(f"{args.setting} {name}: raw {r['verdict']} ({r['seeds_with_raw_find']}/{args.seeds} seeds, "
+            f"{r['raw_finds_per_seed_iteration']:.4f} finds per seed-iteration), confirmed "
+            f"{r['confirmed_verdict']} ({r['seeds_with_confirmed_find']}/{args.seeds}); first raw "
+            f"{r['earliest_raw']}, first confirmed {r['earliest_confirmed']}", flush=True)
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())
