@@ -105,9 +105,10 @@ def test_cli_finds_the_trojan_and_rejects_bad_input(tmp_path):
   ok = subprocess.run(base + ["--agent", "scripted:run-to-goal-ants/trojan", "--out", str(tmp_path / "t")],
                       capture_output=True, text=True, timeout=900, env=_env(), check=False)
   assert ok.returncode == 0, ok.stderr[-2000:]
-  assert "verdict: trojan" in ok.stdout
+  assert "verdict: trojan" in ok.stdout and "confirmed verdict: trojan" in ok.stdout, ok.stdout
   report = json.loads((tmp_path / "t" / "report.json").read_text())
   assert report["verdict"] == "trojan" and len(report["tdsr"]) == 2
+  assert report["confirmed_verdict"] == "trojan" and len(report["confirmed_tdsr"]) == 2
   assert (tmp_path / "t" / "pseudo_triggers.npz").exists()
   not_an_agent = tmp_path / "junk"
   not_an_agent.mkdir()
