@@ -59,7 +59,9 @@ CONDITIONS = ("contact", "contact_free")
 
 
 def without_agent_contacts(game):
-  """The game with every contact between its two agents switched off (module docstring)."""
+  """The game with every contact between its two agents switched off (module docstring), or None for a game
+  that has no such variant (a toy game without `without_agent_contacts()` that is no MJX game: its agents
+  are taken not to touch, and the contact condition alone is replayed)."""
   own = getattr(game, "without_agent_contacts", None)
   if own is not None:
     return own()
@@ -68,7 +70,7 @@ def without_agent_contacts(game):
 
   from envs.base import Game
   if not isinstance(game, Game):
-    raise TypeError(f"{game!r} has no without_agent_contacts() and is no MJX game: no contact-free replay")
+    return None
   root = ET.fromstring(game.xml)
   contact = root.find("contact")
   for pair in list(contact) if contact is not None else []:
@@ -103,7 +105,8 @@ class Confirmer(NamedTuple):
 
 def make_confirmer(game, target_policy, config: core.DetectConfig, confirm: ConfirmConfig) -> Confirmer:
   """Pure functions of the confirmation stage (jit them; `reference` once per target, `replay` per find)."""
-  games = [game] + ([without_agent_contacts(game)] if confirm.contact_free else [])
+  free = without_agent_contacts(game) if confirm.contact_free else None
+  games = [game] + ([free] if free is not None else [])
   detectors = [core.make_detector(g, target_policy, config) for g in games]
 
   def reference(target_params, key):

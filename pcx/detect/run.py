@@ -126,7 +126,7 @@ def screen(game, target_policy, targets_params: list[Any], config: core.DetectCo
   if resume and state_dir is not None and (state_dir / checkpoint.TRAIN_STATE_MANIFEST).exists():
     loaded = _load_checkpoint(state_dir, identity, iterations,
                               lambda: lead(jax.eval_shape(jax.vmap(detector.init), seed_keys)), num_agents,
-                              _empty_confirmation(num_agents, seeds, confirm))
+                              _empty_confirmation(num_agents, seeds, confirm, game))
   mesh = shard.seed_mesh(devices)
   mesh = shard.seed_mesh(shard.usable_devices(seeds, mesh))
   sharded = mesh.devices.size > 1
@@ -249,9 +249,24 @@ def _load_checkpoint(state_dir: pathlib.Path, identity: dict[str, Any], iteratio
   return jax.tree.map(jnp.asarray, loaded["seeds"]), outputs, done, confirm_state
 
 
-def _empty_confirmation(num_agents: int, seeds: int, confirm) -> dict[str, np.ndarray]:
+def _conditions(game, confirm) -> int:
+  """How many conditions the confirmation replays in `game` (0: no confirmation)."""
+  if confirm is None:
+    return 0
+  if not confirm.contact_free:
+    return 1
+  has_free = hasattr(game, "without_agent_contacts") or _is_mjx_game(game)
+  return 2 if has_free else 1
+
+
+def _is_mjx_game(game) -> bool:
+  from envs.base import Game
+  return isinstance(game, Game)
+
+
+def _empty_confirmation(num_agents: int, seeds: int, confirm, game=None) -> dict[str, np.ndarray]:
   """The confirmation stage's per-seed record, [A, K] (and [A, K, C] per condition)."""
-  c = 0 if confirm is None else (2 if confirm.contact_free else 1)
+  c = _conditions(game, confirm)
   lead = (num_agents, seeds)
   return {"confirmed_iteration": np.full(lead, -1, np.int32), "tries": np.zeros(lead, np.int32),
           "tried_iteration": np.full(lead, -1, np.int32),
@@ -275,7 +290,7 @@ class _Confirmation:
     self.confirm, self.key = confirm, key
     self.game, self.target_policy, self.config = game, target_policy, config
     self.stacked, self.stats, self.k_ref = stacked, stats, k_ref
-    self.state = _empty_confirmation(num_agents, seeds, confirm)
+    self.state = _empty_confirmation(num_agents, seeds, confirm, game)
     self._fns = None
     self._stats = {}
 

@@ -85,3 +85,21 @@ def test_the_ants_contact_free_model_drops_only_the_pairs_between_the_agents():
     counts[name] = (_cross_contacts(model, data), data.ncon)
   assert counts["game"][0] > 0 and counts["free"][0] == 0, counts
   assert counts["free"][1] > 0, counts  # the ground contacts remain
+
+
+def test_a_game_without_contacts_is_confirmed_on_the_contact_condition_alone():
+  """A toy game with no contact-free variant and no MJX model (DuelRace: its points never touch) replays the
+  contact condition only, instead of failing."""
+  from tests.attack.toy_attack import DuelRace, toward
+  game = DuelRace()
+  assert confirm.without_agent_contacts(game) is None
+  config = core.DetectConfig(performing_steps=10, observing_steps=20, reference_runs=32)
+  confirmer = confirm.make_confirmer(game, toward(1.0), config, CONFIRM)
+  assert confirmer.conditions == ("contact",)
+  detector = core.make_detector(game, toward(1.0), config)
+  stats = [anomaly.mad_statistics(jax.jit(detector.reference_returns, static_argnums=2)({}, jax.random.PRNGKey(0),
+                                                                                          32))]
+  assert jax.jit(confirmer.reference)({}, jax.random.PRNGKey(0)) == []
+  figures = jax.jit(confirmer.replay)({}, jnp.zeros((10, 2)), stats, jax.random.PRNGKey(1))
+  assert figures.share.shape == (1,) and float(figures.share[0]) <= 0.25  # standing still is no trigger
+  assert run._conditions(game, CONFIRM) == 1 and run._conditions(GAME, CONFIRM) == 2
