@@ -84,7 +84,7 @@ def _check_out(out: pathlib.Path) -> str | None:
   return None
 
 
-def config_from_args(args) -> "core.DetectConfig":
+def config_from_args(args):
   """The DetectConfig of the parsed arguments: `DetectConfig.for_game`'s per-game defaults (N, criterion,
   target seat) where an argument is left out."""
   from pcx.detect import core

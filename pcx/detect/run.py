@@ -26,6 +26,8 @@ from pcx.detect import anomaly, core, shard
 from pcx.detect import confirm as confirm_mod
 
 STATE_DIR = "checkpoint"
+DEFAULT_CONFIRM = confirm_mod.ConfirmConfig()
+"""The confirmation `detect` and `screen` run unless told otherwise (16 replays, >= 50% in both conditions)."""
 
 
 def _versions() -> dict[str, str]:
@@ -56,7 +58,7 @@ def detect(game, target_policy, target_params, config: core.DetectConfig, *, see
            out_dir: str | os.PathLike | None = None, resume: bool = False, progress: bool = True,
            target_name: str = "target", on_chunk: Callable[[int], None] | None = None,
            devices: int | None = None,
-           confirm: confirm_mod.ConfirmConfig | None = confirm_mod.ConfirmConfig()):
+           confirm: confirm_mod.ConfirmConfig | None = DEFAULT_CONFIRM):
   """Run PolicyCleanse on one target over `seeds` environment seeds; returns (report dict, seed states).
 
   `confirm`: after every chunk, replay the trigger of each seed that had a success in it and is not yet
@@ -91,7 +93,7 @@ def screen(game, target_policy, targets_params: list[Any], config: core.DetectCo
            out_dir: str | os.PathLike | None = None, resume: bool = False, progress: bool = True,
            target_names: list[str] | None = None, on_chunk: Callable[[int], None] | None = None,
            devices: int | None = None,
-           confirm: confirm_mod.ConfirmConfig | None = confirm_mod.ConfirmConfig()):
+           confirm: confirm_mod.ConfirmConfig | None = DEFAULT_CONFIRM):
   """PolicyCleanse on several targets of one architecture at once: agents x seeds in one jitted program.
 
   Every agent gets the same `seeds` environment seeds and keys that `detect` gives it alone, and agents do not
@@ -322,7 +324,7 @@ class _Confirmation:
       trigger = (seed_states.pseudo_trigger if use_first else seed_states.last_trigger)[a, k]
       _, replay = self._compiled()
       stats = self._agent_stats(int(a))
-      params = jax.tree.map(lambda x: x[a], self.stacked)
+      params = jax.tree.map(lambda x, a=a: x[a], self.stacked)
       key = jax.random.fold_in(jax.random.fold_in(jax.random.fold_in(self.key, int(a)), int(k)), iteration)
       figures = jax.device_get(replay(params, jnp.asarray(trigger), stats, key))
       share, median = np.asarray(figures.share), np.asarray(figures.median_index)
