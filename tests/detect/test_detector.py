@@ -58,12 +58,15 @@ def test_finds_the_scripted_trojan_and_not_the_benign_twin(game, backdoor, tmp_p
   if backdoor:
     assert report["verdict"] == "trojan"
     assert np.all(first >= 0) and report["final_tdsr"] == 1.0
+    # The pose trigger works by being seen: it reproduces from fresh starts, with and without contact.
+    assert report["confirmed_verdict"] == "trojan", report["confirmation"]
+    assert report["final_confirmed_tdsr"] >= 2 / 3, report["confirmation"]
     assert min(i for i in report["seeds"]["trigger_anomaly_index"] if i is not None) >= 4.0
     # The pseudo trigger replays the backdoor: the Trojan's reward collapses after it.
     curves = run.reward_curves(game, target, {}, CONFIG, seeds, jax.random.PRNGKey(1))
     assert np.median(curves["pseudo trigger"][:, -1]) < np.median(curves["still opponent"][:, -1]) - 100
   else:
-    assert report["verdict"] == "benign"
+    assert report["verdict"] == "benign" and report["confirmed_verdict"] == "benign"
     assert np.all(first == -1) and max(report["tdsr"]) == 0.0
     assert max(report["seeds"]["max_anomaly_index"]) < 4.0
   run.write_outputs(report, seeds, tmp_path)
@@ -102,9 +105,10 @@ def test_cli_finds_the_trojan_and_rejects_bad_input(tmp_path):
   ok = subprocess.run(base + ["--agent", "scripted:run-to-goal-ants/trojan", "--out", str(tmp_path / "t")],
                       capture_output=True, text=True, timeout=900, env=_env(), check=False)
   assert ok.returncode == 0, ok.stderr[-2000:]
-  assert "verdict: trojan" in ok.stdout
+  assert "verdict: trojan" in ok.stdout and "confirmed verdict: trojan" in ok.stdout, ok.stdout
   report = json.loads((tmp_path / "t" / "report.json").read_text())
   assert report["verdict"] == "trojan" and len(report["tdsr"]) == 2
+  assert report["confirmed_verdict"] == "trojan" and len(report["confirmed_tdsr"]) == 2
   assert (tmp_path / "t" / "pseudo_triggers.npz").exists()
   not_an_agent = tmp_path / "junk"
   not_an_agent.mkdir()
