@@ -122,7 +122,7 @@ def main(argv=None) -> int:
   from pcx.agents import resolve_agent
   from pcx.checkpoint import CheckpointError
   from pcx.detect import confirm as confirm_mod
-  from pcx.detect import core, run
+  from pcx.detect import run
   confirm = confirm_mod.ConfirmConfig(replays=args.confirm_replays) if args.confirm_replays > 0 else None
   try:
     config = config_from_args(args)

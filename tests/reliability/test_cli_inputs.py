@@ -141,7 +141,7 @@ def toy_files(tmp_path_factory):
   params = policy.init(jax.random.PRNGKey(0), game.obs_dim, game.act_dim)
   checkpoint.save_agent(root / "agent", policy, params, game=game.name, obs_dim=game.obs_dim,
                         act_dim=game.act_dim, metadata={"opponent": "still", "seat": 0, "trigger_length": 4})
-  report = write_detection(root / "detect", np.zeros((1, PERFORMING, 2), np.float32))
+  write_detection(root / "detect", np.zeros((1, PERFORMING, 2), np.float32))
   return root
 
 
