@@ -163,7 +163,9 @@ def test_resume_refuses_the_checkpoint_of_another_run(tmp_path, error_line):
   argv = _command(out, "--resume")[3:]
   assert main(argv) == 2
   line = error_line("pcx.detect")
-  assert "cannot resume from" in line and "belongs to another run (it differs in config, target" in line, line
+  # The differing parts are listed (config, confirm, target, ...): this identity has none of the run's.
+  assert "cannot resume from" in line and "belongs to another run (it differs in config, " in line, line
+  assert ", target, " in line, line
   assert {p.name: p.read_bytes() for p in state.iterdir()} == before
   assert sorted(os.listdir(out)) == ["checkpoint"]
 
