@@ -29,7 +29,6 @@ import copy
 import json
 import os
 import pathlib
-import platform
 import sys
 import time
 import xml.etree.ElementTree as ET
@@ -40,6 +39,7 @@ import mujoco
 import numpy as np
 
 import envs
+from benchmarks.env_throughput import device_info
 from envs.base import FRAME_SKIP
 
 with open(os.devnull, "w") as _null:  # mujoco-mjx prints "Failed to import warp" without NVIDIA Warp
@@ -48,13 +48,6 @@ with open(os.devnull, "w") as _null:  # mujoco-mjx prints "Failed to import warp
     from mujoco import mjx
   finally:
     sys.stdout = _stdout
-
-
-def device_info() -> dict:
-  dev = jax.devices()[0]
-  return {"platform": dev.platform, "device_kind": dev.device_kind, "device_count": jax.device_count(),
-          "cpu_cores": os.cpu_count(), "host": platform.node(), "jax": jax.__version__,
-          "mujoco": mujoco.__version__}
 
 
 def with_model(game, mj_model):
