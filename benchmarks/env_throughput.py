@@ -37,8 +37,10 @@ def device_info() -> dict:
           "mujoco": mujoco.__version__}
 
 
-def mjx_throughput(game, batch: int, steps: int, reps: int = 3) -> dict:
-  step = jax.vmap(game.step)
+def time_random_rollout(game, step, batch: int, steps: int, reps: int):
+  """(compile seconds, median seconds of a scan, final state): a jitted `lax.scan` of `steps` calls of the
+  batched `step(states, actions)` under uniform random actions, from `batch` resets, timed `reps` times after
+  one warm-up scan."""
 
   def run(state, key):
     def body(s, k):
@@ -58,7 +60,11 @@ def mjx_throughput(game, batch: int, steps: int, reps: int = 3) -> dict:
     t0 = time.perf_counter()
     state = jax.block_until_ready(compiled(state, jax.random.PRNGKey(3 + rep)))
     times.append(time.perf_counter() - t0)
-  best = float(np.median(times))
+  return compile_s, float(np.median(times)), state
+
+
+def mjx_throughput(game, batch: int, steps: int, reps: int = 3) -> dict:
+  compile_s, best, state = time_random_rollout(game, jax.vmap(game.step), batch, steps, reps)
   nonfinite = float(jnp.mean(state.info["nonfinite"]))
   return {"batch": batch, "steps": steps, "reps": reps, "compile_s": compile_s, "seconds": best,
           "env_steps_per_s": batch * steps / best, "physics_steps_per_s": batch * steps * FRAME_SKIP / best,

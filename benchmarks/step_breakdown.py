@@ -36,10 +36,9 @@ import xml.etree.ElementTree as ET
 import jax
 import jax.numpy as jnp
 import mujoco
-import numpy as np
 
 import envs
-from benchmarks.env_throughput import device_info
+from benchmarks.env_throughput import device_info, time_random_rollout
 from envs.base import FRAME_SKIP
 
 with open(os.devnull, "w") as _null:  # mujoco-mjx prints "Failed to import warp" without NVIDIA Warp
@@ -116,26 +115,7 @@ def step_fn(game, variant: str):
 
 
 def time_variant(game, variant: str, batch: int, steps: int, reps: int) -> dict:
-  step = jax.vmap(step_fn(game, variant))
-
-  def run(state, key):
-    def body(s, k):
-      a = jax.random.uniform(k, (batch, 2, game.act_dim), minval=game.ctrl_low, maxval=game.ctrl_high)
-      return step(s, a), ()
-    state, _ = jax.lax.scan(body, state, jax.random.split(key, steps))
-    return state
-
-  state = jax.jit(jax.vmap(game.reset))(jax.random.split(jax.random.PRNGKey(0), batch))
-  t0 = time.perf_counter()
-  compiled = jax.jit(run).lower(state, jax.random.PRNGKey(1)).compile()
-  compile_s = time.perf_counter() - t0
-  state = jax.block_until_ready(compiled(state, jax.random.PRNGKey(2)))
-  times = []
-  for rep in range(reps):
-    t0 = time.perf_counter()
-    state = jax.block_until_ready(compiled(state, jax.random.PRNGKey(3 + rep)))
-    times.append(time.perf_counter() - t0)
-  seconds = float(np.median(times))
+  compile_s, seconds, state = time_random_rollout(game, jax.vmap(step_fn(game, variant)), batch, steps, reps)
   q = state.data.qpos.reshape(batch, -1)
   nonfinite = float(jnp.mean(~jnp.all(jnp.isfinite(q), axis=-1) | state.info["nonfinite"]))
   return {"variant": variant, "batch": batch, "steps": steps, "reps": reps, "compile_s": compile_s,
