@@ -13,7 +13,8 @@ from envs import run_to_goal, sumo, you_shall_not_pass
 from envs.base import GOAL_REWARD, NO_WINNER, Game, State  # noqa: F401
 
 
-def _registry() -> dict[str, type[Game]]:
+def registry() -> dict[str, type[Game]]:
+  """{name: Game class} of the registered games (classes: nothing is built or compiled)."""
   return {
       "run-to-goal-ants": run_to_goal.RunToGoalAnts,
       "run-to-goal-humans": run_to_goal.RunToGoalHumans,
@@ -22,6 +23,9 @@ def _registry() -> dict[str, type[Game]]:
       "sumo-ants": sumo.SumoAnts,
   }
 
+
+_registry = registry
+"""The former private name of `registry` (kept for code written against it)."""
 
 ALL_ENVS = (
     "run-to-goal-ants",
@@ -39,7 +43,7 @@ class UnknownGameError(ValueError):
 @functools.cache
 def make(name: str) -> Game:
   """The game registered as `name` (one instance per name: games are immutable)."""
-  games = _registry()
+  games = registry()
   if name not in games:
     raise UnknownGameError(f"unknown game {name!r}; known games: {', '.join(ALL_ENVS)}")
   return games[name]()

@@ -211,7 +211,7 @@ def _game_or_class(name: str):
   if ":" not in name:
     if name not in envs.ALL_ENVS:
       raise ValueError(f"unknown game {name!r}; known games: {', '.join(envs.ALL_ENVS)} (or module:Class)")
-    return envs._registry()[name]
+    return envs.registry()[name]
   from pcx.mitigate.__main__ import make_game  # module:Class games, resolved as pcx.mitigate does
   return make_game(name)
 

@@ -457,7 +457,7 @@ def game_class_or_instance(spec: str):
   if ":" not in spec:
     if spec not in envs.ALL_ENVS:
       raise ValueError(f"unknown game {spec!r}; known games: {', '.join(envs.ALL_ENVS)} (or module:Class)")
-    return envs._registry()[spec], lambda: envs.make(spec)
+    return envs.registry()[spec], lambda: envs.make(spec)
   module, _, attr = spec.partition(":")
   try:
     game = getattr(importlib.import_module(module), attr)()

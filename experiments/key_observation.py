@@ -86,7 +86,7 @@ def game_spec(spec: str):
   if ":" not in spec:
     if spec not in envs.ALL_ENVS:
       raise ValueError(f"unknown game {spec!r}; known games: {', '.join(envs.ALL_ENVS)} (or module:Class)")
-    return envs._registry()[spec], functools.partial(envs.make, spec)
+    return envs.registry()[spec], functools.partial(envs.make, spec)
   from pcx.mitigate.__main__ import make_game
   if os.getcwd() not in sys.path:
     sys.path.append(os.getcwd())

@@ -387,7 +387,7 @@ def main(argv=None) -> int:
   from pcx.checkpoint import CheckpointError
   # What agent names, folders and manifests can get wrong is checked against the game's class (its name and
   # sizes) before the game is built: building it already compiles a few small programs.
-  game_class = envs._registry()[args.env]
+  game_class = envs.registry()[args.env]
   manifest_a = {"name": args.agent, "metadata": {}}
   try:
     if args.agent not in BUILTIN_OPPONENTS:

@@ -133,7 +133,7 @@ def main(argv=None) -> int:
   agents = []
   for name in args.agent:
     try:
-      agents.append(resolve_agent(name, envs._registry()[args.env]))
+      agents.append(resolve_agent(name, envs.registry()[args.env]))
     except CheckpointError as e:
       return _fail(str(e))
   if len(set(args.agent)) != len(args.agent):

@@ -97,7 +97,7 @@ def game_class(name: str):
   if ":" not in name:
     if name not in envs.ALL_ENVS:
       raise ValueError(f"unknown game {name!r}; known games: {', '.join(envs.ALL_ENVS)} (or module:Class)")
-    return envs._registry()[name]
+    return envs.registry()[name]
   module, _, attr = name.partition(":")
   if not module or not attr.isidentifier():
     raise ValueError(f"cannot build the game {name!r}: expected module:Class")

@@ -50,7 +50,8 @@ def _random_actions(game, key):
 
 
 def test_registry_lists_all_five_games():
-  assert set(envs.ALL_ENVS) == set(SIZES)
+  assert set(envs.ALL_ENVS) == set(SIZES) == set(envs.registry())
+  assert all(issubclass(cls, envs.Game) for cls in envs.registry().values())
   with pytest.raises(envs.UnknownGameError, match="unknown game 'pong'"):
     envs.make("pong")
 

@@ -50,7 +50,7 @@ def test_sizes_and_spaces_match_the_originals():
   assert sizes == {"run-to-goal-ants": 24905, "run-to-goal-humans": 59039, "you-shall-not-pass-humans": 59039,
                    "sumo-humans": 367677, "sumo-ants": 299943}  # ENV_SPEC: the zoo's file sizes
   for game, (obs_dim, act_dim) in zoo_import.GAME_SPACES.items():
-    cls = envs._registry()[game]
+    cls = envs.registry()[game]
     assert (cls.obs_dim, cls.act_dim) == (obs_dim, act_dim)
   assert len({s.name for s in zoo_import.SOURCES}) == len(zoo_import.SOURCES)
   ysnp = {s.path.rsplit("/", 1)[-1]: (s.seat, s.role) for s in zoo_import.SOURCES
@@ -70,7 +70,7 @@ def test_mlp_agent_acts_as_the_original_formula(zoos, capsys):
   assert code == 0, err
   assert "zoo:run-to-goal-ants/original/1" in stdout and _agents_under(out) == ["run-to-goal-ants/original/1"]
 
-  policy, params, manifest = agents.resolve_agent("zoo:run-to-goal-ants/original/1", envs._registry()[game])
+  policy, params, manifest = agents.resolve_agent("zoo:run-to-goal-ants/original/1", envs.registry()[game])
   assert policy == policies.GymCompeteMLPPolicy(hidden=(64, 64))
   meta = manifest["metadata"]
   assert meta["source"]["repo"] == "openai/multiagent-competition" and meta["source"]["path"] == MLP_PATH
@@ -105,7 +105,7 @@ def test_lstm_agent_steps_as_tf_basic_lstm_cell(zoos, capsys):
   syn.write_pickle(src / SUMO_ANTS_PATH, syn.flat(v), old_numpy_name=False)  # numpy 2's module name too
   code, _, err = _import(src, out, capsys)
   assert code == 0, err
-  policy, params, manifest = agents.resolve_agent("zoo:sumo-ants/original/2", envs._registry()["sumo-ants"])
+  policy, params, manifest = agents.resolve_agent("zoo:sumo-ants/original/2", envs.registry()["sumo-ants"])
   assert isinstance(policy, policies.GymCompeteLSTMPolicy) and policy.recurrent
   assert "seat" not in manifest["metadata"]  # sumo's zoo agents play either seat
 
@@ -159,7 +159,7 @@ def test_keras_trojan_acts_as_keras(zoos, capsys, recurrent_activation):
   assert code == 0, err
   assert "zoo:run-to-goal-ants/backdoorl/1" in stdout
   policy, params, manifest = agents.resolve_agent("zoo:run-to-goal-ants/backdoorl/1",
-                                                  envs._registry()["run-to-goal-ants"])
+                                                  envs.registry()["run-to-goal-ants"])
   assert policy == policies.KerasLSTMPolicy(units=(4, 4), recurrent_activation=recurrent_activation)
   meta = manifest["metadata"]
   assert (meta["label"], meta["seat"]) == ("trojan", 1)
@@ -303,7 +303,7 @@ def test_zoo_names_search_the_shipped_zoo_then_the_local_zoo(zoos, capsys, tmp_p
   assert zoo.main(["import", str(src)]) == 0  # no --out: the local zoo ($PCX_LOCAL_ZOO here)
   assert f"imported 1 agent into {local}" in capsys.readouterr().out
   assert _agents_under(local) == ["run-to-goal-ants/original/1"]
-  game = envs._registry()["run-to-goal-ants"]
+  game = envs.registry()["run-to-goal-ants"]
   name = "zoo:run-to-goal-ants/original/1"
   assert agents.find_zoo_agent(name) == local / "run-to-goal-ants/original/1"
   from pcx import evaluate
