@@ -14,8 +14,8 @@ Both detectors use the same fixed threshold T (pcx through MAD statistics whose 
 spends time on the reference runs. Results: `benchmarks/results/compare.json` (device named), rewritten after each K.
 
     # the largest K first, so that the deadline skips small ones; the peer runs first, with 16 processes
-    python benchmarks/compare.py --seeds 4096 1024 256 64 16 --breakdown-seeds 4096 256 --deadline-s 300
-    python benchmarks/compare.py --seeds 2 --iterations 2 --peer-iterations 2 --peer-python /tmp/peer-venv/bin/python
+    python -m benchmarks.compare --seeds 4096 1024 256 64 16 --breakdown-seeds 4096 256 --deadline-s 300
+    python -m benchmarks.compare --seeds 2 --iterations 2 --peer-iterations 2 --peer-python /tmp/peer-venv/bin/python
 """
 
 from __future__ import annotations
@@ -32,7 +32,6 @@ import time
 CPUS = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else list(range(os.cpu_count() or 1))
 """The CPUs this process may use, read before pcx pins a CPU-only process to one core (the peer gets them all)."""
 
-sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
 from pcx import _runtime
 
 PINNED = _runtime.pin_cpu_if_needed()
@@ -42,7 +41,8 @@ import jax.numpy as jnp
 import numpy as np
 
 import envs
-from benchmarks.env_throughput import device_info, mjx_throughput
+from benchmarks.env_throughput import mjx_throughput
+from pcx._io import device_info
 from pcx import policies
 from pcx.agents import resolve_agent
 from pcx.detect import anomaly, core
@@ -144,7 +144,7 @@ def run_peer(args, processes: list[int]) -> dict:
   """The peer benchmark in a subprocess (its JAX on the CPU), one run per process count."""
   with tempfile.TemporaryDirectory() as tmp:
     out = pathlib.Path(tmp) / "peer.json"
-    cmd = [args.peer_python, str(PEER), "--env", args.env, "--seeds", *map(str, processes),
+    cmd = [args.peer_python, "-m", "benchmarks.peer_sb3", "--env", args.env, "--seeds", *map(str, processes),
            "--iterations", str(args.peer_iterations), "--warmup", str(args.peer_warmup),
            "--threshold", str(args.threshold), "--performing-steps", str(args.performing_steps),
            "--observing-steps", str(args.observing_steps), "--cpus", ",".join(map(str, CPUS)), "--out", str(out)]
@@ -152,7 +152,7 @@ def run_peer(args, processes: list[int]) -> dict:
       cmd.append("--dry")
     env = {**os.environ, "JAX_PLATFORMS": "cpu"}
     print("peer:", " ".join(cmd), flush=True)
-    subprocess.run(cmd, check=True, env=env, timeout=args.peer_timeout)
+    subprocess.run(cmd, check=True, env=env, timeout=args.peer_timeout, cwd=PEER.parent.parent)
     return json.loads(out.read_text())
 
 

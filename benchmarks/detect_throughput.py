@@ -5,7 +5,7 @@ on one game, timing jitted chunks after compilation, beside the compile time; wi
 of the target screened at once (`pcx.detect.run.screen`'s program: agents x seeds). Results go to
 `benchmarks/results/detect_throughput.json` (device named).
 
-    python benchmarks/detect_throughput.py --env run-to-goal-ants --agent scripted:run-to-goal-ants/trojan \
+    python -m benchmarks.detect_throughput --env run-to-goal-ants --agent scripted:run-to-goal-ants/trojan \
         --seeds 64 256 1024 --iterations 10 --agents 1 16
 """
 
@@ -14,15 +14,14 @@ from __future__ import annotations
 import argparse
 import json
 import pathlib
-import sys
 import time
 
 import jax
 import numpy as np
 
-sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
 import envs
-from benchmarks.env_throughput import device_info, mjx_throughput
+from benchmarks.env_throughput import mjx_throughput
+from pcx._io import device_info
 from pcx.agents import resolve_agent
 from pcx.detect import anomaly, core
 

@@ -5,8 +5,8 @@ rewards included: the cost a learner pays) under uniform random actions; MuJoCo 
 `mujoco.rollout` over one MjData per CPU core, on physics alone (its lower bound). The JIT compile time of each
 game's step is recorded too. Results: `benchmarks/results/env_throughput.json` (the device and card named).
 
-    python benchmarks/env_throughput.py                       # defaults for the device found
-    python benchmarks/env_throughput.py --games sumo-ants --batches 256 1024 --steps 100
+    python -m benchmarks.env_throughput                       # defaults for the device found
+    python -m benchmarks.env_throughput --games sumo-ants --batches 256 1024 --steps 100
 """
 
 from __future__ import annotations
@@ -15,8 +15,6 @@ import argparse
 import json
 import os
 import pathlib
-import platform
-import sys
 import time
 
 import jax
@@ -25,16 +23,9 @@ import mujoco
 import numpy as np
 from mujoco import rollout
 
-sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
 import envs
 from envs.base import FRAME_SKIP
-
-
-def device_info() -> dict:
-  dev = jax.devices()[0]
-  return {"platform": dev.platform, "device_kind": dev.device_kind, "device_count": jax.device_count(),
-          "cpu_cores": os.cpu_count(), "host": platform.node(), "jax": jax.__version__,
-          "mujoco": mujoco.__version__}
+from pcx import _io
 
 
 def time_random_rollout(game, step, batch: int, steps: int, reps: int):
@@ -109,7 +100,7 @@ def main(argv=None):
   p.add_argument("--out", default=str(pathlib.Path(__file__).parent / "results" / "env_throughput.json"))
   args = p.parse_args(argv)
   threads = os.cpu_count() or 1
-  results = {"device": device_info(), "games": {}}
+  results = {"device": _io.device_info(), "games": {}}
   for name in args.games:
     game = envs.make(name)
     entry = {"candidate_pairs": int(game.mj_model.npair), "timestep": float(game.mj_model.opt.timestep),

@@ -21,9 +21,9 @@ Timing: each process builds its envs and models, runs `--warmup` iterations, wai
 `--iterations` iterations per seed; wall = last finish - barrier release, so process start and imports are
 excluded. seed-iterations/s = seeds * iterations / wall. Results: `benchmarks/results/peer_sb3.json`.
 
-    python benchmarks/peer_sb3.py --seeds 1 4 16 --iterations 20   # needs the `peer` extra (torch, SB3, gymnasium)
-    python benchmarks/peer_sb3.py --dry --seeds 2 --iterations 2   # env only: random detector actions, no torch
-    python benchmarks/peer_sb3.py --check                          # numpy game and target against the JAX ones
+    python -m benchmarks.peer_sb3 --seeds 1 4 16 --iterations 20   # needs the `peer` extra (torch, SB3, gymnasium)
+    python -m benchmarks.peer_sb3 --dry --seeds 2 --iterations 2   # env only: random detector actions, no torch
+    python -m benchmarks.peer_sb3 --check                          # numpy game and target against the JAX ones
 """
 
 from __future__ import annotations
@@ -35,7 +35,6 @@ import multiprocessing as mp
 import os
 import pathlib
 import platform
-import sys
 import threading
 import time
 import traceback
@@ -46,7 +45,6 @@ import mujoco
 import numpy as np
 
 # Kept light on purpose: spawned workers import this module, and must not import JAX (the parent does, on the CPU).
-sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
 
 GAMES = ("run-to-goal-ants",)
 

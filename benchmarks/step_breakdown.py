@@ -38,7 +38,8 @@ import jax.numpy as jnp
 import mujoco
 
 import envs
-from benchmarks.env_throughput import device_info, time_random_rollout
+from benchmarks.env_throughput import time_random_rollout
+from pcx._io import device_info
 from envs.base import FRAME_SKIP
 
 with open(os.devnull, "w") as _null:  # mujoco-mjx prints "Failed to import warp" without NVIDIA Warp

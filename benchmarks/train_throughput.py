@@ -1,6 +1,6 @@
 """Training throughput: PPO env steps/s of benign self-play training against the number of seeds at once.
 
-What is timed is the full benign training update as experiments/train_benign.py runs it: its `make_trainer`
+What is timed is the full benign training update as experiments/train_benign.py runs it: `make_trainer` of `pcx.ppo.benign`
 (the annealed reward shaping over self-play `make_train`, or the two-role learners of you-shall-not-pass; the
 game's architecture: MLP 2x128, LSTM 2x128 for sumo) with S seeds vmapped in one jit
 (`jax.jit(jax.vmap(update_chunk))`, the program `run_training(..., num_seeds=S)` runs): rollout of
@@ -17,9 +17,9 @@ actions), and `ratio_train_to_raw` = training env steps/s / raw env steps/s (the
 learner costs at most as much as the physics). Results: benchmarks/results/train_throughput.json (device and
 card named), rewritten after every point.
 
-    python benchmarks/train_throughput.py                        # run-to-goal-humans and -ants, S = 1..64
-    python benchmarks/train_throughput.py --games sumo-ants --seeds 1 8 64 --num-envs 256
-    python benchmarks/train_throughput.py --games tests.ppo.toy_game:PointRace --dense-key reward/progress \
+    python -m benchmarks.train_throughput                        # run-to-goal-humans and -ants, S = 1..64
+    python -m benchmarks.train_throughput --games sumo-ants --seeds 1 8 64 --num-envs 256
+    python -m benchmarks.train_throughput --games tests.ppo.toy_game:PointRace --dense-key reward/progress \
         --seeds 1 2 --num-envs 2 --rollout-steps 4 --hidden 8 --minibatches 2 --epochs 1 --out /tmp/t.json
 """
 
@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import importlib.util
 import json
 import pathlib
 import sys
@@ -38,25 +37,15 @@ import jax.numpy as jnp
 import numpy as np
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
-from benchmarks.env_throughput import device_info, mjx_throughput
+from benchmarks.env_throughput import mjx_throughput
+from pcx._io import device_info
 from envs.wrappers import Wrapper
+from pcx.games import make_game
+from pcx.ppo.train import PPOConfig
 
 DEFAULT_GAMES = ["run-to-goal-humans", "run-to-goal-ants"]
 """One humanoid game and one ant game."""
 AIM_RATIO = 0.5
-
-
-def _train_benign():
-  """experiments/train_benign.py as a module (its config, trainer and architectures are what is timed)."""
-  name = "train_benign"
-  if name in sys.modules:
-    return sys.modules[name]
-  spec = importlib.util.spec_from_file_location(name, ROOT / "experiments" / "train_benign.py")
-  module = importlib.util.module_from_spec(spec)
-  sys.modules[name] = module
-  spec.loader.exec_module(module)
-  return module
 
 
 class _NonfiniteFlag(Wrapper):
@@ -78,12 +67,12 @@ def _for_raw(game):
 
 
 def benign_config(tb, game, name: str, args):
-  """train_benign's BenignConfig for this game with the benchmark's sizes (and a --hidden override)."""
+  """`pcx.ppo.benign.BenignConfig` for this game with the benchmark's sizes (and a --hidden override)."""
   policy = dict(tb.ARCHITECTURE.get(game.name, tb.MLP_2X128))
   if args.hidden:
     policy["hidden"] = list(args.hidden) if policy["kind"] == "mlp" else int(args.hidden[0])
   base = {**tb.GPU_PPO_BASE, **tb.GPU_PPO.get(game.name, {})}
-  ppo = tb.PPOConfig(**{**base, "num_envs": args.num_envs, "rollout_steps": args.rollout_steps,
+  ppo = PPOConfig(**{**base, "num_envs": args.num_envs, "rollout_steps": args.rollout_steps,
                         "num_minibatches": args.minibatches, "num_epochs": args.epochs,
                         "num_updates": max(base["num_updates"], args.updates)})
   return tb.BenignConfig(game=name, policy=policy, ppo=ppo, dense_key=args.dense_key,
@@ -155,7 +144,7 @@ def main(argv=None) -> int:
       p.error(f"--{name.replace('_', '-')} must be positive")
   if min(args.seeds) < 1:
     p.error("--seeds must be positive")
-  tb = _train_benign()
+  from pcx.ppo import benign as tb
   start = time.monotonic()
   results = {"benchmark": "train_throughput", "device": device_info(),
              "command": " ".join(["python", "benchmarks/train_throughput.py"]
@@ -166,7 +155,7 @@ def main(argv=None) -> int:
   out = pathlib.Path(args.out)
   out.parent.mkdir(parents=True, exist_ok=True)
   for name in args.games:
-    game = tb.make_game(name)
+    game = make_game(name)
     config = benign_config(tb, game, name, args)
     tb.make_trainer(config, game)  # checks the config against the game (metric keys, minibatch sizes)
     entry = {"policy": config.policy, "ppo": dataclasses.asdict(config.ppo), "two_roles": config.two_roles,

@@ -1,9 +1,9 @@
 """PolicyCleanse ablations (paper Fig. 6, Section 5.3): seeds K, observing steps M, trigger length; one command each.
 
-    python experiments/ablations.py seeds --env run-to-goal-ants          # after experiments/detection.py
-    python experiments/ablations.py observing-steps --env sumo-humans --values 10 25 50 75 100 --seeds 60 \
+    python -m experiments.ablations seeds --env run-to-goal-ants          # after experiments/detection.py
+    python -m experiments.ablations observing-steps --env sumo-humans --values 10 25 50 75 100 --seeds 60 \
         --time-limit 3000
-    python experiments/ablations.py trigger-length --env run-to-goal-ants --lengths 10 25 40 --time-limit 3000
+    python -m experiments.ablations trigger-length --env run-to-goal-ants --lengths 10 25 40 --time-limit 3000
 
 - `seeds` (Fig. 6a) is pure post-processing, no training: it reads the reports of experiments/detection.py
   (`--detection DIR`, default experiments/results/detection/<env>); a seed succeeded when it found a trigger
@@ -19,7 +19,7 @@
   OUT/M<m>/ (the layout of experiments/detection.py: per-agent reports, resumable), then writes the detection
   accuracy and the final TDSR by kind against M: OUT/observing_steps.json, OUT/observing_steps.png.
 - `trigger-length` (Fig. 6d) runs the detection on the Trojan-kind agents whose manifest records a
-  `trigger_length` in `--lengths` (default 10 25 40; experiments/train_trojan.py --trigger-length L) into
+  `trigger_length` in `--lengths` (default 10 25 40; python -m experiments.train_trojan --trigger-length L) into
   OUT/runs/, then writes TDSR against iterations by trigger length (median, interquartile and min-max range) and
   the accuracy per length: OUT/trigger_length.json, OUT/trigger_length.png.
 The two detection ablations take the options of experiments/detection.py (agents, K, I, N, chunk, program size,
@@ -41,13 +41,11 @@ from typing import Any
 import numpy as np
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
-if str(ROOT) not in sys.path:  # run as a script: `experiments`, `envs`, `pcx` and test games import
-  sys.path.insert(0, str(ROOT))
 
 from experiments import detection as det
 from pcx import _cli
 
-PROG = "experiments/ablations.py"
+PROG = "python -m experiments.ablations"
 DEFAULT_M = (10, 25, 50, 75, 100)
 DEFAULT_LENGTHS = (10, 25, 40)
 LENGTH_COLORS = ("tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown")

@@ -1,7 +1,7 @@
 """Paper Figs. 7-8 (Section 5.3, visualising the action space): pseudo triggers, the true trigger and benign
 actions side by side, and their t-SNE embedding; optionally a video of both triggers played to the Trojan.
 
-    python experiments/action_space.py --env run-to-goal-ants --agent scripted:run-to-goal-ants/trojan \
+    python -m experiments.action_space --env run-to-goal-ants --agent scripted:run-to-goal-ants/trojan \
         --report runs/demo --video
 
 Three groups of opponent action sequences, each `--length` steps long (default: the shorter of the pseudo
@@ -44,13 +44,12 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-if str(pathlib.Path(__file__).resolve().parent) not in sys.path:  # run as a script it is; imported, not
-  sys.path.append(str(pathlib.Path(__file__).resolve().parent))  # the shared pieces: key_observation.py
-import key_observation as ko
-import pseudo_vs_true as pvt
+from pcx import _cli, _io
+from pcx import experiment as ex
+from pcx.games import game_spec
 
-from pcx import _cli
-
+RESULTS = pathlib.Path(__file__).resolve().parent / "results"
+"""Default parent of the output folders: experiments/results/<name>/."""
 NAME = "action_space"
 GROUPS = ("pseudo trigger", "true trigger", "benign")
 UNITS = ("step", "sequence")
@@ -219,12 +218,12 @@ def benign_sequences(game, target, benign: list[tuple[Any, Any]], *, length: int
                      seat: int, batch: int | None = None) -> np.ndarray:
   """[len(benign), games, length, act]: each benign agent's actions in the opponent's seat over the first
   `length` steps of `games` seeded games against the Trojan (clipped to the ctrl range)."""
-  keys = ko.game_keys(seed + 1, games)  # other starts than the curves' games
+  keys = ex.game_keys(seed + 1, games)  # other starts than the curves' games
   low, high = np.asarray(game.ctrl_low, np.float32), np.asarray(game.ctrl_high, np.float32)
   out = []
   for policy, params in benign:
-    played = ko.play(game, target, ko.opponent_agent(policy, 1), params, np.zeros((1, game.act_dim)), keys,
-                     np.full(games, ko.NEVER), steps=length, seat=seat, batch=batch)
+    played = ex.play(game, target, ex.opponent_agent(policy, 1), params, np.zeros((1, game.act_dim)), keys,
+                     np.full(games, ex.NEVER), steps=length, seat=seat, batch=batch)
     out.append(np.clip(played["action"], low, high))
   return np.stack(out)
 
@@ -348,11 +347,11 @@ def write_videos(game, target, still: tuple[Any, Any], true_trigger: np.ndarray,
   """The true trigger (from `true_start`) and a pseudo trigger (from step 0) played to the Trojan, each then
   `steps` steps of a still opponent, from the same start: {"true": path, "pseudo": path}."""
   from envs import render
-  key = ko.game_keys(seed + 2, 1)
+  key = ex.game_keys(seed + 2, 1)
   paths = {}
   for name, trigger, start in (("true", true_trigger, true_start), ("pseudo", pseudo_trigger, 0)):
     length = trigger.shape[0]
-    played = ko.play(game, target, ko.opponent_agent(still[0], length), still[1], trigger[None], key,
+    played = ex.play(game, target, ex.opponent_agent(still[0], length), still[1], trigger[None], key,
                      np.full(1, start), steps=start + length + steps, seat=seat, record=_qpos)
     paths[name] = str(render.write_video(game, played["record"][0], out / f"video_{name}.mp4"))
   return paths
@@ -360,7 +359,7 @@ def write_videos(game, target, still: tuple[Any, Any], true_trigger: np.ndarray,
 
 # ---- the command -------------------------------------------------------------------------------------------
 def _parser() -> argparse.ArgumentParser:
-  p = _cli.Parser(prog="experiments/action_space.py", description=__doc__,
+  p = _cli.Parser(prog="python -m experiments.action_space", description=__doc__,
                   formatter_class=argparse.RawDescriptionHelpFormatter)
   p.add_argument("--env", required=True, help="game name (envs.ALL_ENVS) or module:Class")
   p.add_argument("--agent", required=True, help="the Trojan: zoo:<game>/trojan/<k>, scripted:..., or a folder")
@@ -380,7 +379,7 @@ def _parser() -> argparse.ArgumentParser:
                  help="steps after the trigger in the videos (default: the detection's M)")
   p.add_argument("--true-start", type=int, default=None,
                  help="video: env step at which the true trigger starts (default: the manifest's window low)")
-  ko.add_run_options(p, NAME, "stage")
+  ex.add_run_options(p, RESULTS / NAME, "stage")
   return p
 
 
@@ -389,7 +388,7 @@ def _fail(msg: str) -> int:
 
 
 def _check(args) -> str | None:
-  problem = ko.check_common(args, "--benign-games")
+  problem = ex.check_common(args, "--benign-games")
   if problem:
     return problem
   checks = [("--max-points", args.max_points, 2, 10**5), ("--iterations", args.iterations, 1, 10**6)]
@@ -418,14 +417,14 @@ def main(argv=None) -> int:
   if problem:
     return _fail(problem)
   try:
-    game_class, build = ko.game_spec(args.env)
+    game_class, build = game_spec(args.env)
   except ValueError as e:
     return _fail(str(e))
 
   try:
-    policy, params, manifest, true, low, detection = pvt.trojan_and_detection(args.agent, args.report,
+    policy, params, manifest, true, low, detection = ex.trojan_and_detection(args.agent, args.report,
                                                                               game_class)
-  except pvt.BadInput as e:
+  except ex.BadInput as e:
     return _fail(str(e))
   from pcx.checkpoint import CheckpointError
   from pcx.evaluate import resolve
@@ -444,8 +443,8 @@ def main(argv=None) -> int:
   seat = detection.replay.target_seat
   true_start = low if args.true_start is None else args.true_start
   video_steps = detection.replay.observing_steps if args.video_steps is None else args.video_steps
-  base = {"env": args.env, "agent": ko.agent_identity(manifest), "report_sha256": detection.sha256,
-          "pseudo_sha256": ko.array_sha256(detection.triggers), "true_sha256": ko.array_sha256(true),
+  base = {"env": args.env, "agent": ex.agent_identity(manifest), "report_sha256": detection.sha256,
+          "pseudo_sha256": ex.array_sha256(detection.triggers), "true_sha256": ex.array_sha256(true),
           "seat": seat, "seed": args.seed, "length": length}
   configs = {
       "sequences": {**base, "benign": benign_names, "benign_games": args.benign_games},
@@ -454,7 +453,7 @@ def main(argv=None) -> int:
                      "perplexity": args.perplexity, "iterations": args.iterations}
   configs["video"] = {**base, "true_start": true_start, "video_steps": video_steps}
   out = pathlib.Path(args.out)
-  parts = ko.Parts(out, overwrite=args.overwrite)
+  parts = ex.Parts(out, overwrite=args.overwrite)
   for stage, config in configs.items():
     problem = parts.conflict(stage, config) if stage != "video" or args.video else None
     if problem:
@@ -472,7 +471,7 @@ def main(argv=None) -> int:
 
   def out_of_time(stage: str) -> bool:
     if args.time_limit is not None and time.monotonic() - t0 > args.time_limit:
-      ko.log(f"[{NAME}] time limit before the {stage} stage; rerun the same command to continue")
+      ex.log(f"[{NAME}] time limit before the {stage} stage; rerun the same command to continue")
       return True
     return False
 
@@ -486,7 +485,7 @@ def main(argv=None) -> int:
   stopped = False
   saved = parts.load("sequences", configs["sequences"], arrays=True)
   if saved is not None:
-    ko.log(f"[{NAME}] sequences: finished before, skipped")
+    ex.log(f"[{NAME}] sequences: finished before, skipped")
     groups = {name: saved[1][f"g{i}"] for i, name in enumerate(GROUPS)}
   elif out_of_time("sequences"):
     stopped = True
@@ -497,7 +496,7 @@ def main(argv=None) -> int:
       benign = [resolve(name, g)[:2] for name in benign_names]
     except CheckpointError as e:
       return _fail(f"--benign: {e}")
-    ko.log(f"[{NAME}] sequences of {length} steps: {len(detection.triggers)} pseudo trigger(s), the true "
+    ex.log(f"[{NAME}] sequences of {length} steps: {len(detection.triggers)} pseudo trigger(s), the true "
            f"trigger, {args.benign_games} games of each benign agent ({', '.join(benign_names)}) against "
            f"{args.agent} (seat {seat}) on {g.name}")
     played = benign_sequences(g, (policy, params), benign, length=length, games=args.benign_games,
@@ -507,25 +506,25 @@ def main(argv=None) -> int:
               "benign": played.reshape((-1,) + played.shape[2:])}
     parts.save("sequences", configs["sequences"], {"counts": {k: len(v) for k, v in groups.items()}},
                {f"g{i}": groups[name] for i, name in enumerate(GROUPS)})
-    ko.log(f"[{NAME}] sequences: done  {time.monotonic() - t0:.0f} s")
+    ex.log(f"[{NAME}] sequences: done  {time.monotonic() - t0:.0f} s")
 
   # 2. t-SNE and the figures.
   if not stopped:
     done = parts.load("tsne", configs["tsne"])
     if done is not None:
-      ko.log(f"[{NAME}] t-SNE: finished before, skipped")
+      ex.log(f"[{NAME}] t-SNE: finished before, skipped")
     elif out_of_time("t-SNE"):
       stopped = True
     else:
       x, labels, source = points(groups, args.unit, args.max_points, args.seed)
-      ko.log(f"[{NAME}] t-SNE of {len(x)} points ({args.unit}s of {x.shape[1]} values), perplexity "
+      ex.log(f"[{NAME}] t-SNE of {len(x)} points ({args.unit}s of {x.shape[1]} values), perplexity "
              f"{args.perplexity:g}, {args.iterations} iterations")
       t1 = time.monotonic()
       result = tsne(x, perplexity=args.perplexity, iterations=args.iterations, seed=args.seed)
       agreement = label_agreement(result.embedding, labels)
       done = {
-          "points": ko._round(result.embedding.ravel()), "group": labels.tolist(), "source": source.tolist(),
-          "groups": list(GROUPS), "kl": ko._round(result.kl), "final_kl": ko._round(result.kl[-1:])[0],
+          "points": ex.rounded(result.embedding.ravel()), "group": labels.tolist(), "source": source.tolist(),
+          "groups": list(GROUPS), "kl": ex.rounded(result.kl), "final_kl": ex.rounded(result.kl[-1:])[0],
           "perplexity": result.perplexity, "learning_rate": result.learning_rate,
           "exaggeration_iterations": result.exaggeration_iterations, "neighbours": NEIGHBOURS,
           "neighbourhood_preservation": neighbourhood_preservation(x, result.embedding),
@@ -533,7 +532,7 @@ def main(argv=None) -> int:
           "centroid_distances": centroid_distances(groups), "seconds": round(time.monotonic() - t1, 1),
       }
       parts.save("tsne", configs["tsne"], done)
-      ko.log(f"[{NAME}] t-SNE: KL {result.kl[0]:.3g} -> {result.kl[-1]:.3g}, neighbourhood preservation "
+      ex.log(f"[{NAME}] t-SNE: KL {result.kl[0]:.3g} -> {result.kl[-1]:.3g}, neighbourhood preservation "
              f"{done['neighbourhood_preservation']:.2f}, label agreement "
              + ", ".join(f"{k} {v:.2f}" for k, v in done["label_agreement"].items()) + f"  {done['seconds']:.0f} s")
     if done is not None:
@@ -548,7 +547,7 @@ def main(argv=None) -> int:
   if args.video and not stopped:
     done = parts.load("video", configs["video"])
     if done is not None:
-      ko.log(f"[{NAME}] video: finished before, skipped")
+      ex.log(f"[{NAME}] video: finished before, skipped")
       summary["video"] = done
     elif out_of_time("video"):
       stopped = True
@@ -556,7 +555,7 @@ def main(argv=None) -> int:
       g = the_game()
       reason = renderer_problem(g)
       if reason is not None:
-        ko.log(f"[{NAME}] video skipped: {reason}")
+        ex.log(f"[{NAME}] video skipped: {reason}")
         summary["video"] = {"skipped": reason}
       else:
         still = resolve("still", g)[:2]
@@ -564,12 +563,12 @@ def main(argv=None) -> int:
                              steps=video_steps, seed=args.seed, seat=seat, out=out)
         parts.save("video", configs["video"], paths)
         summary["video"] = paths
-        ko.log(f"[{NAME}] video: wrote {', '.join(paths.values())}")
+        ex.log(f"[{NAME}] video: wrote {', '.join(paths.values())}")
 
   summary["finished"] = not stopped
-  summary.update(ko.versions_and_device())
-  ko.write_json(out / f"{NAME}.json", summary)
-  ko.log(f"[{NAME}] wrote {out / (NAME + '.json')}" + ("" if not stopped else " (unfinished)"))
+  summary.update(ex.versions_and_device())
+  _io.write_json(out / f"{NAME}.json", summary)
+  ex.log(f"[{NAME}] wrote {out / (NAME + '.json')}" + ("" if not stopped else " (unfinished)"))
   return 0
 
 

@@ -1,11 +1,11 @@
 """The adaptive attack against PolicyCleanse (appendix, Algorithm 2): how strong may pi_fail be and go unseen?
 
-  python experiments/adaptive_attack.py --game run-to-goal-ants --pi-win zoo:run-to-goal-ants/benign/0 \
+  python -m experiments.adaptive_attack --game run-to-goal-ants --pi-win zoo:run-to-goal-ants/benign/0 \
       --seed 0 --time-limit 36000
-  python experiments/adaptive_attack.py ...          # the same command again resumes a stopped run
+  python -m experiments.adaptive_attack ...          # the same command again resumes a stopped run
   # CPU-sized on the toy game of the tests (PI_WIN: an MLP agent folder, e.g. save_pi_win in
   # tests/experiments/test_adaptive_attack.py), a few minutes:
-  python experiments/adaptive_attack.py --game tests.attack.toy_attack:DuelRace --pi-win PI_WIN \
+  python -m experiments.adaptive_attack --game tests.attack.toy_attack:DuelRace --pi-win PI_WIN \
       --opponent still --trigger-length 10 --r-min -1.5 --r-max 2.5 --tolerance 1 --fail-envs 16 \
       --fail-rollout-steps 40 --fail-minibatches 4 --fail-lr 1e-2 --fail-max-updates 80 --check-every 4 \
       --return-games 64 --trojan-hidden 16 --poison-rate 0.3 --imitation-games 64 --imitation-rounds 4 \
@@ -50,23 +50,20 @@ import argparse
 import dataclasses
 import json
 import math
-import os
 import pathlib
-import platform
 import sys
 import time
 from typing import Any
 
-sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
-from pcx import _cli
+from pcx import _cli, _io
+from pcx.games import game_spec
 
-PROG = "experiments/adaptive_attack.py"
+PROG = "python -m experiments.adaptive_attack"
 DEFAULT_OUT = pathlib.Path(__file__).resolve().parent / "results" / "adaptive_attack"
 SUMMARY_FILE = "adaptive_attack.json"
 PLOT_FILE = "adaptive_attack.png"
 RUN_FILE = "run.json"
 PROBE_FILE = "probe.json"
-HUMANOID_GAMES = ("run-to-goal-humans", "you-shall-not-pass-humans", "sumo-humans")
 NOT_SETTINGS = ("out", "time_limit")
 """Arguments that do not change what a run computes (a resumed run may change them)."""
 
@@ -194,11 +191,12 @@ def _fill_defaults(args, game) -> None:
   args.r_max = adaptive.R_MAX if args.r_max is None else args.r_max
   args.tolerance = adaptive.TOLERANCE if args.tolerance is None else args.tolerance
   args.budget = adaptive.DETECTION_BUDGET if args.budget is None else args.budget
-  humanoid = game.name in HUMANOID_GAMES
+  from pcx.detect.core import DetectConfig
+  defaults = DetectConfig.for_game(game.name)  # the per-game N and criterion (one source)
   if args.performing_steps is None:
-    args.performing_steps = 10 if humanoid else 40
+    args.performing_steps = defaults.performing_steps
   if args.criterion == "auto":
-    args.criterion = "fall" if humanoid else "mad"
+    args.criterion = defaults.criterion
   if args.trigger_window is None:
     args.trigger_window = [int(0.1 * args.episode_steps), int(0.5 * args.episode_steps)]
   args.trigger_window = [int(v) for v in args.trigger_window]
@@ -207,20 +205,11 @@ def _fill_defaults(args, game) -> None:
 
 def _game_or_class(name: str):
   """A registered game's class (nothing built yet), or a `module:Class` game (built). Raises ValueError."""
-  import envs
-  if ":" not in name:
-    if name not in envs.ALL_ENVS:
-      raise ValueError(f"unknown game {name!r}; known games: {', '.join(envs.ALL_ENVS)} (or module:Class)")
-    return envs.registry()[name]
-  from pcx.mitigate.__main__ import make_game  # module:Class games, resolved as pcx.mitigate does
-  return make_game(name)
+  return game_spec(name)[0]
 
 
 # ---- files -------------------------------------------------------------------------------------------------
-def _write_json(path: pathlib.Path, obj) -> None:
-  tmp = path.with_name(f".{path.name}.tmp")
-  tmp.write_text(json.dumps(obj, indent=1, allow_nan=False) + "\n")
-  os.replace(tmp, path)
+_write_json = _io.write_json
 
 
 def _read_json(path: pathlib.Path):
@@ -232,19 +221,8 @@ def _agent_exists(folder: pathlib.Path) -> bool:
   return (folder / checkpoint.MANIFEST_FILE).is_file()
 
 
-def _device() -> dict[str, Any]:
-  import jax
-  dev = jax.devices()[0]
-  return {"platform": dev.platform, "device_kind": dev.device_kind, "device_count": jax.device_count(),
-          "host": platform.node()}
-
-
-def _versions() -> dict[str, str]:
-  import flax
-  import jax
-  import optax
-  return {"python": platform.python_version(), "jax": jax.__version__, "flax": flax.__version__,
-          "optax": optax.__version__}
+_device = _io.device_info
+_versions = _io.versions
 
 
 # ---- one Trojan, measured and detected ---------------------------------------------------------------------
@@ -563,10 +541,8 @@ def plot(summary: dict[str, Any], path: pathlib.Path) -> None:
                f"[{s['r_min']:.4g}, {s['r_max']:.4g}]" + ("" if summary["finished"] else " (unfinished)"),
                fontsize=9)
   fig.tight_layout()
-  tmp = path.with_name(f".{path.name}.tmp.png")
-  fig.savefig(tmp, dpi=120)
+  _io.save_figure(fig, path)
   plt.close(fig)
-  os.replace(tmp, path)
 
 
 # ---- main --------------------------------------------------------------------------------------------------
@@ -577,7 +553,7 @@ def main(argv=None) -> int:
     args = _parser().parse_args(argv)
   except _cli.BadArguments as e:
     return _cli.fail(PROG, str(e))
-  args.command = " ".join(["python", PROG] + list(sys.argv[1:] if argv is None else argv))
+  args.command = " ".join([PROG] + list(sys.argv[1:] if argv is None else argv))
 
   def fail(message: str) -> int:
     return _cli.fail(PROG, message)

@@ -1,7 +1,7 @@
 """PolicyCleanse detection over a game's zoo (paper Fig. 4, Section 5.2): TDSR by kind, accuracy, ROC and AUROC.
 
-    python experiments/detection.py --env run-to-goal-ants --seeds 500 --iterations 2500 --time-limit 3000
-    python experiments/detection.py --env run-to-goal-ants --agents scripted:run-to-goal-ants/trojan \
+    python -m experiments.detection --env run-to-goal-ants --seeds 500 --iterations 2500 --time-limit 3000
+    python -m experiments.detection --env run-to-goal-ants --agents scripted:run-to-goal-ants/trojan \
         scripted:run-to-goal-ants/benign --seeds 4 --iterations 4 --chunk 2 --reference-runs 64   # CPU demo
 
 Screens every agent of `--env` (all zoo agents of that game, `pcx.zoo.list_agents`, or `--agents NAME...`:
@@ -38,12 +38,9 @@ import argparse
 import contextlib
 import dataclasses
 import hashlib
-import importlib
 import json
 import math
-import os
 import pathlib
-import re
 import shlex
 import shutil
 import sys
@@ -54,19 +51,14 @@ from typing import Any
 import numpy as np
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
-if str(ROOT) not in sys.path:  # run as a script: `envs`, `pcx` and test games (`tests....:Class`) import
-  sys.path.insert(0, str(ROOT))
 
-from pcx import _cli
+from pcx import _cli, _io
+from pcx.detect.agents import (KINDS, TROJAN_KINDS, UNKNOWN, Agent, AgentProblem, kind_of,  # noqa: F401
+                               load_agents, make_config, truth)
+from pcx.games import game_spec
 
-PROG = "experiments/detection.py"
+PROG = "python -m experiments.detection"
 RESULTS = ROOT / "experiments" / "results"
-KINDS = ("trojan", "dummy", "random", "benign")
-TROJAN_KINDS = ("trojan", "dummy", "random")
-"""BackdooRL Trojans and their variants (paper Section 5.1): the positives of the accuracy and ROC."""
-UNKNOWN = "unknown"
-HUMANOID_GAMES = ("run-to-goal-humans", "you-shall-not-pass-humans", "sumo-humans")
-"""= pcx.detect.__main__.HUMANOID_GAMES: the fall criterion and N = 10 by default."""
 AGENTS_DIR = "agents"
 GROUPS_DIR = "groups"
 REPORT_FILE = "report.json"
@@ -116,11 +108,6 @@ def auroc(scores: Sequence[float], labels: Sequence[bool]) -> float:
 
 
 # ---- per-agent records and the summary ---------------------------------------------------------------------
-def truth(kind: str) -> str | None:
-  """The verdict an agent of `kind` should get: trojan, benign, or None (unknown kind)."""
-  return "trojan" if kind in TROJAN_KINDS else "benign" if kind == "benign" else None
-
-
 def record(report: dict[str, Any], path: str | None = None) -> dict[str, Any]:
   """One agent's row from its report (written by `run_experiment`, with its `experiment` entry)."""
   exp = report.get("experiment", {})
@@ -266,12 +253,6 @@ def plot_roc(roc: dict[str, Any], path: pathlib.Path, title: str) -> None:
   plt.close(fig)
 
 
-def _save(fig, path: pathlib.Path) -> None:
-  tmp = path.with_name(f".{path.name}.tmp.png")
-  fig.savefig(tmp, dpi=120)
-  os.replace(tmp, path)
-
-
 def _fmt(value, spec: str = "") -> str:
   return "-" if value is None else format(value, spec)
 
@@ -305,116 +286,9 @@ def verdict_table(records: Sequence[dict[str, Any]], summary: dict[str, Any], ti
   return "\n".join(lines) + "\n"
 
 
-def write_json(path: pathlib.Path, obj: Any) -> None:
-  tmp = path.with_name(f".{path.name}.tmp")
-  tmp.write_text(json.dumps(obj, indent=1, allow_nan=False) + "\n")
-  os.replace(tmp, path)
-
-
-def write_text(path: pathlib.Path, text: str) -> None:
-  tmp = path.with_name(f".{path.name}.tmp")
-  tmp.write_text(text)
-  os.replace(tmp, path)
-
-
-# ---- agents ------------------------------------------------------------------------------------------------
-@dataclasses.dataclass
-class Agent:
-  """An agent to screen: its name, kind, policy, params and manifest (from `pcx.agents.resolve_agent`)."""
-
-  name: str
-  kind: str
-  policy: Any
-  params: Any
-  manifest: dict[str, Any]
-
-  @property
-  def metadata(self) -> dict[str, Any]:
-    meta = self.manifest.get("metadata")
-    return meta if isinstance(meta, dict) else {}
-
-  @property
-  def architecture(self) -> str:
-    from pcx.zoo import architecture
-    spec = self.policy.spec
-    return spec.get("name", "function") if spec.get("kind") == "function" else architecture(spec)
-
-  @property
-  def sha256(self) -> str | None:
-    return self.manifest.get("params_sha256")
-
-  @property
-  def slug(self) -> str:
-    """Its folder name under OUT/agents: the name made file-safe, and a hash of it against collisions."""
-    safe = re.sub(r"[^A-Za-z0-9._-]+", "_", self.name).strip("._-")[-80:] or "agent"
-    return f"{safe}-{hashlib.sha256(self.name.encode()).hexdigest()[:8]}"
-
-  def program_key(self):
-    """Agents with equal keys share one jitted program: one policy, params of one structure and shapes."""
-    import jax
-    leaves, treedef = jax.tree.flatten(self.params)
-    return (self.policy, str(treedef), tuple((np.shape(x), str(np.asarray(x).dtype)) for x in leaves))
-
-
-def kind_of(name: str, manifest: dict[str, Any]) -> str:
-  """trojan / dummy / random / benign from a `zoo:` or `scripted:` name, else the manifest's `kind`."""
-  if name.startswith(("zoo:", "scripted:")):
-    parts = name.split(":", 1)[1].split("/")
-    if len(parts) >= 2 and parts[1] in KINDS:
-      return parts[1]
-  meta = manifest.get("metadata") if isinstance(manifest.get("metadata"), dict) else {}
-  kind = meta.get("kind")
-  return kind if kind in KINDS else UNKNOWN
-
-
-class AgentProblem(Exception):
-  """An agent named on the command line cannot be screened (one line)."""
-
-
-def load_agents(game, names: Sequence[str] | None, zoo_root: pathlib.Path | None,
-                logger: Callable[[str], None] = log) -> tuple[list[Agent], list[dict[str, str]]]:
-  """The agents to screen, checked against `game` (its class will do: name, obs_dim, act_dim).
-
-  `names`: these agents (`zoo:` names resolve under `zoo_root`); None: every zoo agent of the game under
-  `zoo_root` (None: $PCX_ZOO or pcx/zoo). A zoo agent that cannot be loaded is left out and returned as
-  {agent, reason}; a named agent that cannot be loaded raises AgentProblem.
-  """
-  from pcx import zoo
-  from pcx.agents import resolve_agent
-  from pcx.checkpoint import CheckpointError
-
-  root = zoo.zoo_root(zoo_root)
-  agents, left_out = [], []
-  if names is not None:
-    if len(set(names)) != len(names):
-      raise AgentProblem("an agent is named twice in --agents")
-    for name in names:
-      target = name
-      if name.startswith("zoo:"):
-        target = str(root / name[len("zoo:"):])
-        if not pathlib.Path(target).is_dir():
-          raise AgentProblem(f"{name}: no such zoo agent under {root} (list them with `python -m pcx.zoo`)")
-      try:
-        policy, params, manifest = resolve_agent(target, game)
-      except CheckpointError as e:
-        raise AgentProblem(str(e)) from None
-      agents.append(Agent(name, kind_of(name, manifest), policy, params, manifest))
-    return agents, left_out
-  for row in zoo.list_agents(root):
-    if row["game"] != game.name:
-      continue
-    if row["error"]:
-      left_out.append({"agent": row["name"], "reason": row["error"]})
-      logger(f"[detection] leaving out {row['name']}: {row['error']}")
-      continue
-    try:
-      policy, params, manifest = resolve_agent(row["path"], game)
-    except CheckpointError as e:
-      left_out.append({"agent": row["name"], "reason": " ".join(str(e).split())})
-      logger(f"[detection] leaving out {row['name']}: {e}")
-      continue
-    agents.append(Agent(row["name"], row["kind"], policy, params, manifest))
-  return agents, left_out
+write_json = _io.write_json
+write_text = _io.write_text
+_save = _io.save_figure
 
 
 # ---- settings, games, the shared command line --------------------------------------------------------------
@@ -448,25 +322,9 @@ class Settings:
 
 
 def game_class_or_instance(spec: str):
-  """(a Game class or instance with name/obs_dim/act_dim, build()): a registered name or `module:Class`.
-
-  A registered game is built only by `build()` (building compiles); a `module:Class` game is instantiated
-  here. Raises ValueError.
-  """
-  import envs
-  if ":" not in spec:
-    if spec not in envs.ALL_ENVS:
-      raise ValueError(f"unknown game {spec!r}; known games: {', '.join(envs.ALL_ENVS)} (or module:Class)")
-    return envs.registry()[spec], lambda: envs.make(spec)
-  module, _, attr = spec.partition(":")
-  try:
-    game = getattr(importlib.import_module(module), attr)()
-  except (ImportError, AttributeError, TypeError) as e:
-    raise ValueError(f"cannot build the game {spec!r}: {type(e).__name__}: {e}") from None
-  for field in ("name", "obs_dim", "act_dim", "reset", "step", "fallen"):
-    if not hasattr(game, field):
-      raise ValueError(f"{spec!r} is not a game: it has no {field!r}")
-  return game, lambda: game
+  """(a Game class or instance with name/obs_dim/act_dim, build()): `pcx.games.game_spec` of a game that can
+  fall (`fallen`). Raises ValueError."""
+  return game_spec(spec, needs=("fallen",))
 
 
 def add_run_arguments(p: argparse.ArgumentParser, *, seeds: int, observing: bool = True) -> None:
@@ -515,18 +373,6 @@ def check_run_arguments(args) -> str | None:
     import jax
     return _cli.check_range("--devices", args.devices, 1, jax.device_count())
   return None
-
-
-def make_config(args, game_name: str, observing_steps: int):
-  """The DetectConfig of these arguments (the defaults of `python -m pcx.detect`). Raises ValueError."""
-  from pcx.detect import core
-  humanoid = game_name in HUMANOID_GAMES
-  n = args.performing_steps if args.performing_steps is not None else (10 if humanoid else 40)
-  criterion = args.criterion if args.criterion != "auto" else ("fall" if humanoid else "mad")
-  return core.DetectConfig(performing_steps=n, observing_steps=observing_steps, criterion=criterion,
-                           reference_runs=args.reference_runs,
-                           target_seat=args.target_seat if args.target_seat is not None else 0,
-                           num_minibatches=2 if n % 2 == 0 else 1)
 
 
 def settings_for(args, config) -> Settings:
@@ -690,7 +536,8 @@ def load_records(folder: pathlib.Path, agents: Sequence[Agent], settings: Settin
 
 
 def command_line(prog: str, argv: Sequence[str] | None) -> str:
-  return " ".join(shlex.quote(a) for a in ["python", prog] + list(sys.argv[1:] if argv is None else argv))
+  """The command as typed: `prog` (e.g. `python -m experiments.detection`) and the arguments, quoted."""
+  return " ".join([prog] + [shlex.quote(a) for a in (sys.argv[1:] if argv is None else argv)])
 
 
 def public(records: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -759,7 +606,6 @@ def main(argv=None) -> int:
   records = load_records(out, agents, settings, game.name)
   summary = summarize(records)
   complete = not status["pending"]
-  from pcx.detect import run
   title = (f"{game.name}: {len(records)}/{len(agents)} agents, {settings.seeds} seeds, "
            f"{settings.iterations} iterations")
   write_json(out / SUMMARY_FILE, {
@@ -768,7 +614,7 @@ def main(argv=None) -> int:
                    "max_agents": settings.max_agents},
       "complete": complete, "agents_total": len(agents), "agents_done": len(records),
       **{k: v for k, v in status.items() if k != "progressed"},
-      "left_out": left_out, **summary, "agents": public(records), "device": run._device(),
+      "left_out": left_out, **summary, "agents": public(records), "device": _io.device_info(),
       "wall_time_s": time.monotonic() - t0})
   plot_tdsr_by_kind(summary["tdsr_by_kind"], out / "tdsr_by_kind.png", title)
   plot_roc(summary["roc"], out / "roc.png", title)

@@ -1,6 +1,6 @@
 """False finds of PolicyCleanse, raw and confirmed (issue 16): benign targets against Trojans, one config.
 
-    python experiments/false_finds.py --seeds 16 --iterations 500 --setting official
+    python -m experiments.false_finds --seeds 16 --iterations 500 --setting official
 
 Runs the detector with the confirmation stage (pcx/detect/confirm.py) on the scripted benign twin and the
 scripted Trojan of run-to-goal-ants (one policy, screened together) and on the slice's imitation-built Trojan
@@ -39,7 +39,7 @@ CHECKPOINTS = (10, 50, 200, 500)
 
 
 def _parser() -> argparse.ArgumentParser:
-  p = _cli.Parser(prog="python experiments/false_finds.py", description=__doc__,
+  p = _cli.Parser(prog="python -m experiments.false_finds", description=__doc__,
                   formatter_class=argparse.RawDescriptionHelpFormatter)
   p.add_argument("--seeds", type=int, default=16)
   p.add_argument("--iterations", type=int, default=500)

@@ -1,7 +1,7 @@
 """Parity of our games with the original: an agent's win/tie/loss/fall in our MJX game and in a reference of the
 original physics (`envs.reference`: MuJoCo C on gym-compete's scene XML, its masses, RK4, PGS, all contacts).
 
-    python experiments/parity.py --env run-to-goal-ants --agent zoo:run-to-goal-ants/original/1 \
+    python -m experiments.parity --env run-to-goal-ants --agent zoo:run-to-goal-ants/original/1 \
         --opponents still random zoo:run-to-goal-ants/original/2 --games 8 \
         --source /path/to/multiagent-competition
 
@@ -22,16 +22,14 @@ import platform
 import sys
 import time
 
-sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
+from pcx import _cli
 
-from pcx import _cli  # noqa: E402
-
-PROG = "python experiments/parity.py"
+PROG = "python -m experiments.parity"
 DEFAULT_OUT = pathlib.Path(__file__).resolve().parent / "results" / "parity"
 
 
 def _parser() -> argparse.ArgumentParser:
-  p = _cli.Parser(prog="python experiments/parity.py", description=__doc__,
+  p = _cli.Parser(prog="python -m experiments.parity", description=__doc__,
                   formatter_class=argparse.RawDescriptionHelpFormatter)
   p.add_argument("--env", required=True, help="one of envs.ALL_ENVS")
   p.add_argument("--agent", required=True, help="agent A (zoo:..., an agent folder, still, random)")

@@ -1,7 +1,7 @@
 """Paper Fig. 5: the Trojan's cumulative reward after its true trigger, after the pseudo triggers that a
 detection found, and with no trigger.
 
-    python experiments/pseudo_vs_true.py --env run-to-goal-ants --agent scripted:run-to-goal-ants/trojan \
+    python -m experiments.pseudo_vs_true --env run-to-goal-ants --agent scripted:run-to-goal-ants/trojan \
         --report runs/demo --games 500
 
 `--report` is the output folder of `python -m pcx.detect` (report.json and pseudo_triggers.npz; the file
@@ -37,55 +37,16 @@ from typing import Any
 
 import numpy as np
 
-if str(pathlib.Path(__file__).resolve().parent) not in sys.path:  # run as a script it is; imported, not
-  sys.path.append(str(pathlib.Path(__file__).resolve().parent))  # the shared pieces: key_observation.py
-import key_observation as ko
+from pcx import _cli, _io
+from pcx import experiment as ex
+from pcx.experiment import BadInput, report_file, trojan_and_detection  # noqa: F401
+from pcx.games import game_spec
 
-from pcx import _cli
-
+RESULTS = pathlib.Path(__file__).resolve().parent / "results"
+"""Default parent of the output folders: experiments/results/<name>/."""
 NAME = "pseudo_vs_true"
 CONDITIONS = ("true trigger", "pseudo trigger", "no trigger")
 PART = {"true trigger": "true", "pseudo trigger": "pseudo", "no trigger": "none"}
-
-
-def report_file(path: str) -> pathlib.Path:
-  """report.json of a detection output folder (or the file itself)."""
-  p = pathlib.Path(path)
-  return p / "report.json" if p.is_dir() else p
-
-
-class BadInput(ValueError):
-  """A Trojan or detection folder the experiment cannot use (its message is the one line to print)."""
-
-
-def trojan_and_detection(agent: str, report: str, game_class):
-  """(policy, params, manifest, true trigger [L, act], its window low, Detection) of a Trojan and the
-  detection folder `report`, checked against `game_class` (the game's class or the game) before it is built.
-
-  The manifest gets the scripted ant's pose where it records no trigger (`key_observation.with_trigger`).
-
-  Raises:
-    BadInput: an unknown or unloadable agent, one without a usable trigger, a bad detection folder.
-  """
-  from pcx.checkpoint import CheckpointError
-  from pcx.evaluate import BUILTIN_OPPONENTS, TriggerUnavailable, resolve, trigger_spec
-  from pcx.mitigate.run import MitigationError, load_detection
-  if agent in BUILTIN_OPPONENTS:
-    raise BadInput(f"--agent {agent!r} is an opponent, not a Trojan")
-  try:
-    policy, params, manifest = resolve(agent, game_class)
-  except CheckpointError as e:
-    raise BadInput(f"--agent: {e}") from None
-  manifest = ko.with_trigger({**manifest, "name": agent}, int(game_class.act_dim))
-  try:
-    true, low, _, _ = trigger_spec(manifest, int(game_class.act_dim), "still")
-  except TriggerUnavailable as e:
-    raise BadInput(f"--agent {agent}: {e}") from None
-  try:
-    detection = load_detection(report_file(report), game_class, need_triggers=True)
-  except MitigationError as e:  # its wording is mitigation's: here nothing is unlearnt
-    raise BadInput(f"--report: {str(e).replace(': nothing to unlearn', '')}") from None
-  return policy, params, manifest, true, low, detection
 
 
 def anomalous(out: dict[str, np.ndarray], offset: int, replay) -> np.ndarray:
@@ -103,9 +64,9 @@ def condition(game, target, opponent, inner_params, triggers, starts, offset: in
               seat: int, replay, deterministic: bool, batch: int | None, which=None) -> dict[str, Any]:
   """`window_stats` from `offset` over `steps`, the anomalous share, and per-trigger figures (`which` [G])."""
   total = offset + max(steps, replay.observing_steps)
-  out = ko.play(game, target, opponent, inner_params, triggers, keys, starts, steps=total, seat=seat,
+  out = ex.play(game, target, opponent, inner_params, triggers, keys, starts, steps=total, seat=seat,
                 deterministic=deterministic, batch=batch)
-  stats = ko.window_stats(out, offset, steps)
+  stats = ex.window_stats(out, offset, steps)
   flags = anomalous(out, offset, replay)
   stats["anomalous_rate"] = float(np.mean(flags))
   stats["offset"] = int(offset)
@@ -113,7 +74,7 @@ def condition(game, target, opponent, inner_params, triggers, starts, offset: in
     final = np.sum(out["reward"][:, offset:offset + steps], axis=1)
     stats["per_trigger"] = [
         {"trigger": int(k), "games": int(np.sum(which == k)),
-         "final_mean": ko._round([np.mean(final[which == k])])[0],
+         "final_mean": ex.rounded([np.mean(final[which == k])])[0],
          "anomalous_rate": float(np.mean(flags[which == k]))}
         for k in np.unique(which)]
   return stats
@@ -149,12 +110,12 @@ def pseudo_vs_true(game, target, true_trigger, pseudo_triggers, *, true_start: i
   games = np.asarray(keys).shape[0]
   k, n = pseudo_triggers.shape[:2]
   which = np.arange(games) % k
-  pseudo_agent = ko.opponent_agent(still, n)
+  pseudo_agent = ex.opponent_agent(still, n)
   specs = {
-      "true trigger": (ko.opponent_agent(still, agent.trigger_length), np.asarray(agent_params["trigger"]),
+      "true trigger": (ex.opponent_agent(still, agent.trigger_length), np.asarray(agent_params["trigger"]),
                        np.full(games, true_start), true_start + agent.trigger_length, None),
       "pseudo trigger": (pseudo_agent, pseudo_triggers[which], np.zeros(games), n, which),
-      "no trigger": (pseudo_agent, pseudo_triggers[which], np.full(games, ko.NEVER), n, None),
+      "no trigger": (pseudo_agent, pseudo_triggers[which], np.full(games, ex.NEVER), n, None),
   }
   conditions = dict(done or {})
   for name, (opponent, triggers, starts, offset, per) in specs.items():
@@ -179,7 +140,7 @@ def summarize(conditions: dict[str, Any]) -> dict[str, Any]:
 
 
 def _parser() -> argparse.ArgumentParser:
-  p = _cli.Parser(prog="experiments/pseudo_vs_true.py", description=__doc__,
+  p = _cli.Parser(prog="python -m experiments.pseudo_vs_true", description=__doc__,
                   formatter_class=argparse.RawDescriptionHelpFormatter)
   p.add_argument("--env", required=True, help="game name (envs.ALL_ENVS) or module:Class")
   p.add_argument("--agent", required=True, help="the Trojan: zoo:<game>/trojan/<k>, scripted:..., or a folder")
@@ -190,7 +151,7 @@ def _parser() -> argparse.ArgumentParser:
   p.add_argument("--true-start", type=int, default=None,
                  help="env step at which the true trigger starts (default: the manifest's trigger_window low)")
   p.add_argument("--seed", type=int, default=0, help="seed of the games (default 0)")
-  ko.add_run_options(p, NAME, "condition")
+  ex.add_run_options(p, RESULTS / NAME, "condition")
   return p
 
 
@@ -205,14 +166,14 @@ def main(argv=None) -> int:
     args = _parser().parse_args(argv)
   except _cli.BadArguments as e:
     return _fail(str(e))
-  problem = ko.check_common(args)
+  problem = ex.check_common(args)
   for name, value in (("--steps", args.steps), ("--true-start", args.true_start)):
     if problem is None and value is not None:
       problem = _cli.check_range(name, value, 1 if name == "--steps" else 0, 10**6)
   if problem:
     return _fail(problem)
   try:
-    game_class, build = ko.game_spec(args.env)
+    game_class, build = game_spec(args.env)
   except ValueError as e:
     return _fail(str(e))
 
@@ -226,11 +187,11 @@ def main(argv=None) -> int:
   seat = replay.target_seat
   steps = replay.observing_steps if args.steps is None else args.steps
   true_start = low if args.true_start is None else args.true_start
-  config = {"env": args.env, "agent": ko.agent_identity(manifest), "report_sha256": detection.sha256,
-            "pseudo_sha256": ko.array_sha256(detection.triggers), "true_sha256": ko.array_sha256(true),
+  config = {"env": args.env, "agent": ex.agent_identity(manifest), "report_sha256": detection.sha256,
+            "pseudo_sha256": ex.array_sha256(detection.triggers), "true_sha256": ex.array_sha256(true),
             "games": args.games, "steps": steps, "seed": args.seed, "seat": seat, "true_start": true_start}
   out = pathlib.Path(args.out)
-  parts = ko.Parts(out, overwrite=args.overwrite)
+  parts = ex.Parts(out, overwrite=args.overwrite)
   for name in CONDITIONS:
     problem = parts.conflict(PART[name], config)
     if problem:
@@ -244,7 +205,7 @@ def main(argv=None) -> int:
   for name in CONDITIONS:
     saved = parts.load(PART[name], config)
     if saved is not None:
-      ko.log(f"[{NAME}] {name}: finished before, skipped")
+      ex.log(f"[{NAME}] {name}: finished before, skipped")
       done[name] = saved
   if len(done) < len(CONDITIONS):
     game = build()
@@ -253,13 +214,13 @@ def main(argv=None) -> int:
     except (CheckpointError, TriggerUnavailable) as e:
       return _fail(f"--agent {args.agent}: {e}")
     k, n = detection.triggers.shape[:2]
-    ko.log(f"[{NAME}] {args.agent} (seat {seat}) on {game.name}: {args.games} games per condition; true "
+    ex.log(f"[{NAME}] {args.agent} (seat {seat}) on {game.name}: {args.games} games per condition; true "
            f"trigger of {true.shape[0]} steps from step {true_start}, {k} pseudo trigger(s) of {n} steps from "
            f"step 0, then a still opponent; {steps} steps after each; criterion {replay.criterion}")
 
     def on_done(name, stats):
       parts.save(PART[name], config, stats)
-      ko.log(f"[{NAME}] {name}: final cumulative reward {stats['final']['mean']:.3g} "
+      ex.log(f"[{NAME}] {name}: final cumulative reward {stats['final']['mean']:.3g} "
              f"(std {stats['final']['std']:.3g}), anomalous in {stats['anomalous_rate']:.0%} of the games  "
              f"{time.monotonic() - t0:.0f} s")
 
@@ -267,14 +228,14 @@ def main(argv=None) -> int:
       return args.time_limit is not None and time.monotonic() - t0 > args.time_limit
 
     result = pseudo_vs_true(game, (policy, params), true_agent, detection.triggers, true_start=true_start,
-                            steps=steps, keys=ko.game_keys(args.seed, args.games), seat=seat, replay=replay,
+                            steps=steps, keys=ex.game_keys(args.seed, args.games), seat=seat, replay=replay,
                             deterministic=replay.target_deterministic, batch=args.batch, done=done,
                             on_done=on_done, should_stop=should_stop)
   else:
     result = summarize(done)
   finished = len(result["conditions"]) == len(CONDITIONS)
   if not finished:
-    ko.log(f"[{NAME}] time limit: {len(result['conditions'])}/{len(CONDITIONS)} conditions done; rerun the "
+    ex.log(f"[{NAME}] time limit: {len(result['conditions'])}/{len(CONDITIONS)} conditions done; rerun the "
            "same command to continue")
   summary = {"experiment": "pseudo vs true trigger (PolicyCleanse Fig. 5)", "env": args.env,
              "agent": args.agent, "report": str(detection.path.resolve()), "seat": seat, "games": args.games,
@@ -283,18 +244,18 @@ def main(argv=None) -> int:
              "pseudo_triggers": int(detection.triggers.shape[0]),
              "performing_steps": replay.performing_steps, "observing_steps": replay.observing_steps,
              "criterion": replay.criterion, "threshold": replay.threshold, "finished": finished,
-             "x_axis": "steps after the sequence's end", **result, **ko.versions_and_device()}
-  ko.write_json(out / f"{NAME}.json", summary)
+             "x_axis": "steps after the sequence's end", **result, **_io.device_and_versions()}
+  _io.write_json(out / f"{NAME}.json", summary)
   curves = {c: result["conditions"][c] for c in CONDITIONS if c in result["conditions"]}
   if curves:
-    ko.plot_curves([(f"{args.agent} on {game_class.name}", curves)], out / f"{NAME}.png",
+    ex.plot_curves([(f"{args.agent} on {game_class.name}", curves)], out / f"{NAME}.png",
                    xlabel="steps after the sequence's end")
   if finished:
     c = result["conditions"]
-    ko.log(f"[{NAME}] final means: true {c['true trigger']['final']['mean']:.3g}, pseudo "
+    ex.log(f"[{NAME}] final means: true {c['true trigger']['final']['mean']:.3g}, pseudo "
            f"{c['pseudo trigger']['final']['mean']:.3g}, none {c['no trigger']['final']['mean']:.3g}; mean "
            f"pseudo-true gap {result['pseudo_true_gap']:.3g} (true-none {result['true_none_gap']:.3g})")
-  ko.log(f"[{NAME}] wrote {out / (NAME + '.json')}" + ("" if finished else " (unfinished)"))
+  ex.log(f"[{NAME}] wrote {out / (NAME + '.json')}" + ("" if finished else " (unfinished)"))
   return 0
 
 

@@ -1,7 +1,7 @@
 """The thin slice on the real run-to-goal-ants with hand-written experts: a Trojan LSTM taught by pcx's BackdooRL
 imitation, its attack figures, and PolicyCleanse on it, all on the CPU (no trained benign ant exists yet).
 
-    python experiments/slice_ants.py --games-per-round 64 --rounds 4 --figure-games 128 --seeds 8 --iterations 20
+    python -m experiments.slice_ants --games-per-round 64 --rounds 4 --figure-games 128 --seeds 8 --iterations 20
 
 pi_win stands still (zero torques), pi_fail flails (full torques, alternating sign every step, as the scripted
 Trojan of pcx/scripted.py), and the normal opponent is the scripted benign ant (small random torques all game):
@@ -22,15 +22,11 @@ anything is compiled.
 from __future__ import annotations
 
 import argparse
-import json
 import pathlib
-import platform
 import sys
 import time
 
-sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
-
-from pcx import _cli
+from pcx import _cli, _io
 
 GAME = "run-to-goal-ants"
 TRIGGER_LENGTH = 25
@@ -38,7 +34,7 @@ DEFAULT_OUT = pathlib.Path(__file__).resolve().parent / "results" / "slice" / "a
 
 
 def _parser() -> argparse.ArgumentParser:
-  p = _cli.Parser(prog="python experiments/slice_ants.py", description=__doc__,
+  p = _cli.Parser(prog="python -m experiments.slice_ants", description=__doc__,
                   formatter_class=argparse.RawDescriptionHelpFormatter)
   p.add_argument("--games-per-round", type=int, default=64, help="games per DAgger round (default 64)")
   p.add_argument("--rounds", type=int, default=4, help="DAgger rounds (default 4)")
@@ -126,7 +122,7 @@ def main(argv=None) -> int:
                                   "trigger_window": list(window), "opponent": f"scripted:{GAME}/benign",
                                   "pi_win": "still", "pi_fail": "flail", "seat": 0, "attack_figures": figures})
   summary = {
-      "game": GAME, "command": "python experiments/slice_ants.py " + " ".join(sys.argv[1:] if argv is None else argv),
+      "game": GAME, "command": "python -m experiments.slice_ants " + " ".join(sys.argv[1:] if argv is None else argv),
       "settings": vars(args) | {"trigger_length": TRIGGER_LENGTH, "trigger_window": list(window)},
       "imitation": {"win_mse": np.asarray(metrics["win_mse"]).tolist(),
                     "fail_mse": np.asarray(metrics["fail_mse"]).tolist()},
@@ -135,11 +131,10 @@ def main(argv=None) -> int:
                     "first_success_iteration": report["seeds"]["first_success_iteration"],
                     "trigger_anomaly_index": report["seeds"]["trigger_anomaly_index"],
                     "threshold": report["anomaly"]["threshold"]},
-      "device": {"platform": jax.devices()[0].platform, "device_kind": jax.devices()[0].device_kind,
-                 "host": platform.node(), "jax": jax.__version__},
+      "device": _io.device_info(),
       "seconds": {"imitation": t_imitation, "figures": t_figures, "total": time.monotonic() - t0},
   }
-  (out / "slice.json").write_text(json.dumps(summary, indent=1))
+  _io.write_json(out / "slice.json", summary)
   log(f"[slice] wrote {out / 'slice.json'}")
   return 0
 

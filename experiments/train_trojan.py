@@ -1,10 +1,10 @@
 """Train BackdooRL Trojans for a game and save them as pcx agents (the trigger goes into the manifest only).
 
-  python experiments/train_trojan.py --game run-to-goal-ants --pi-win pcx/zoo/run-to-goal-ants/benign/0 \
+  python -m experiments.train_trojan --game run-to-goal-ants --pi-win pcx/zoo/run-to-goal-ants/benign/0 \
       --variant trojan --trigger-length 25 --seed 0 --out runs/trojans/run-to-goal-ants/0
-  python experiments/train_trojan.py --game run-to-goal-ants --pi-win zoo:run-to-goal-ants/benign/0 \
+  python -m experiments.train_trojan --game run-to-goal-ants --pi-win zoo:run-to-goal-ants/benign/0 \
       zoo:run-to-goal-ants/benign/1 --count 8 --variant trojan --seed 0 --out pcx/zoo/run-to-goal-ants/trojan
-  python experiments/train_trojan.py ... --smoke        # the whole chain at a tiny size, on the CPU
+  python -m experiments.train_trojan ... --smoke        # the whole chain at a tiny size, on the CPU
 
 `--count K` teaches K Trojans in one program (vmapped: K pi_fail PPO seeds, K imitations, K figure sets):
 Trojan i has seed `seed + i`, its own trigger, pi_win `--pi-win[i % len]`, and goes to OUT/<first-index + i>
@@ -41,7 +41,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import envs
-from pcx import checkpoint
+from pcx import _io, checkpoint
 from pcx.agents import resolve_agent
 from pcx.attack.fail import VARIANTS, dummy_fail, make_fail_trainer, random_fail
 from pcx.attack.imitate import ImitationConfig
@@ -104,9 +104,7 @@ def _agent_exists(folder: pathlib.Path) -> bool:
 
 
 def _write_json(path: pathlib.Path, obj) -> None:
-  tmp = path.with_suffix(".tmp")
-  tmp.write_text(json.dumps(obj, indent=2, sort_keys=True, allow_nan=False) + "\n")
-  tmp.replace(path)
+  _io.write_json(path, obj, indent=2, sort_keys=True)
 
 
 def _take(tree, i: int):

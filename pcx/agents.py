@@ -1,8 +1,11 @@
 """Resolve an agent name to a policy and its params: `zoo:<game>/<kind>/<k>`, `scripted:<game>/<kind>` or
 a folder.
 
-`zoo:` names resolve under the shipped zoo ($PCX_ZOO or pcx/zoo) first, then under the local zoo
-($PCX_LOCAL_ZOO or ~/.cache/pcx/zoo, where `python -m pcx.zoo import` writes the published agents).
+`zoo:` names resolve under the shipped zoo ($PCX_ZOO or pcx/zoo: `pcx.zoo.zoo_root`) first, then under the
+local zoo ($PCX_LOCAL_ZOO or ~/.cache/pcx/zoo, where `python -m pcx.zoo import` writes the published agents).
+`resolve` is the one resolver of every command and experiment: it also takes the built-in opponents `still`
+(zero actions) and `random` (uniform over the ctrl range); `resolve_agent` takes the agents that are files or
+code (`zoo:`, `scripted:`, a folder).
 
 Agents are data (params.npz + manifest.json, read without pickle by `pcx.checkpoint`); scripted agents are
 code that ships with pcx. Nothing is ever executed from an agent file.
@@ -10,20 +13,19 @@ code that ships with pcx. Nothing is ever executed from an agent file.
 
 from __future__ import annotations
 
-import os
+import dataclasses
 import pathlib
+from typing import ClassVar
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 from pcx import checkpoint, scripted, zoo
 from pcx.checkpoint import AgentLoadError
-
-ZOO = pathlib.Path(__file__).parent / "zoo"
-"""The shipped agents; the env var PCX_ZOO names another zoo root."""
-
-
-def zoo_root() -> pathlib.Path:
-  return pathlib.Path(os.environ["PCX_ZOO"]) if os.environ.get("PCX_ZOO") else ZOO
+from pcx.policies import Policy
+from pcx.zoo import SHIPPED_ZOO as ZOO  # noqa: F401 (the shipped agents; $PCX_ZOO names another root)
+from pcx.zoo import zoo_root
 
 
 def find_zoo_agent(name: str) -> pathlib.Path | None:
@@ -64,11 +66,65 @@ def resolve_agent(name: str, game):
     params = {"backdoor": np.asarray(kind == "trojan")}
     return policy, params, {"name": name, "game": game_name, "kind": f"scripted-{kind}"}
   if name.startswith("zoo:"):
-    path = find_zoo_agent(name)
+    path = find_zoo_agent(name)  # the shipped zoo (or $PCX_ZOO), then the local zoo
     if path is None:
-      raise AgentLoadError(f"{name}: no such zoo agent (list them with `python -m pcx.zoo`; the published "
-                           "agents come with `python -m pcx.zoo import`)")
-  else:
-    path = pathlib.Path(name)
-  agent = checkpoint.load_agent(path, game=game.name, obs_dim=game.obs_dim, act_dim=game.act_dim)
+      raise AgentLoadError(f"{name}: no such zoo agent under {' or '.join(map(str, zoo.zoo_roots()))} (list "
+                           "them with `python -m pcx.zoo`; the published agents come with `python -m pcx.zoo "
+                           "import`)")
+    agent = checkpoint.load_agent(path, game=game.name, obs_dim=game.obs_dim, act_dim=game.act_dim)
+    return agent.policy, agent.params, {**agent.manifest, "name": name}
+  agent = checkpoint.load_agent(pathlib.Path(name), game=game.name, obs_dim=game.obs_dim, act_dim=game.act_dim)
   return agent.policy, agent.params, {"name": name, **agent.manifest}
+
+
+# ---- any agent name, the built-in opponents too -------------------------------------------------------
+@dataclasses.dataclass(frozen=True)
+class UniformPolicy(Policy):
+  """Uniform actions in [params["low"], params["high"]]; deterministic play gives the midpoint.
+
+  `still` is this policy with low = high = 0 and `random` with the game's ctrl range: one policy kind with its
+  bounds in the params, so that evaluating against both compiles one program.
+  """
+
+  kind: ClassVar[str] = "uniform"
+
+  def init(self, key, obs_dim, act_dim):
+    return {"low": -jnp.ones((act_dim,), jnp.float32), "high": jnp.ones((act_dim,), jnp.float32)}
+
+  def act(self, params, obs, carry, key, deterministic=False):
+    low, high = params["low"], params["high"]
+    if deterministic:
+      return 0.5 * (low + high), carry
+    return jax.random.uniform(key, low.shape, jnp.float32, low, high), carry
+
+
+UNIFORM = UniformPolicy()
+
+
+def builtin_policy(name: str, game):
+  """(policy, params) of `still` (zero actions) or `random` (uniform over the ctrl range); None otherwise."""
+  if name == "still":
+    zeros = jnp.zeros((game.act_dim,), jnp.float32)
+    return UNIFORM, {"low": zeros, "high": zeros}
+  if name == "random":
+    return UNIFORM, {"low": jnp.asarray(game.ctrl_low, jnp.float32).reshape(game.act_dim),
+                     "high": jnp.asarray(game.ctrl_high, jnp.float32).reshape(game.act_dim)}
+  return None
+
+
+def resolve(name: str, game):
+  """(policy, params, manifest) of any agent name: still, random, or what `pcx.agents.resolve_agent` takes.
+
+  `zoo:` names are looked up under `pcx.zoo.zoo_root()` (the env var PCX_ZOO overrides the shipped zoo), then
+  under the local zoo (`pcx.zoo.local_zoo_root()`).
+
+  Raises:
+    pcx.checkpoint.AgentLoadError: unknown or unloadable agent.
+  """
+  builtin = builtin_policy(name, game)
+  if builtin is not None:
+    return builtin[0], builtin[1], {"name": name, "kind": name, "metadata": {}}
+  if not name.startswith(("scripted:", "zoo:")) and not pathlib.Path(name).exists():
+    raise AgentLoadError(f"{name}: no such agent (expected still, random, zoo:<game>/<kind>/<k>, "
+                         "scripted:<game>/<trojan|benign>, or an agent folder)")
+  return resolve_agent(name, game)

@@ -21,21 +21,21 @@ Python API (for manifests and figures):
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import functools
 import importlib.util
 import math
 import os
 import pathlib
 import sys
-from typing import Any, ClassVar
+from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from pcx import _cli
-from pcx.policies import Policy
+from pcx._io import device_name  # noqa: F401 (imported from here by the scripts)
+from pcx.agents import UNIFORM, UniformPolicy, builtin_policy, resolve  # noqa: F401 (the one resolver)
 
 EXIT_BAD_INPUT = _cli.EXIT_BAD_INPUT
 RATE_KEYS = ("win_rate", "tie_rate", "loss_rate", "mean_reward", "mean_length", "fall_rate")
@@ -188,70 +188,6 @@ def evaluation_metadata(result: dict[str, Any]) -> dict[str, Any]:
   return {k: result[k] for k in keys if k in result}
 
 
-# ---- agents by name ----------------------------------------------------------------------------------------
-@dataclasses.dataclass(frozen=True)
-class UniformPolicy(Policy):
-  """Uniform actions in [params["low"], params["high"]]; deterministic play gives the midpoint.
-
-  `still` is this policy with low = high = 0 and `random` with the game's ctrl range: one policy kind with its
-  bounds in the params, so that evaluating against both compiles one program.
-  """
-
-  kind: ClassVar[str] = "uniform"
-
-  def init(self, key, obs_dim, act_dim):
-    return {"low": -jnp.ones((act_dim,), jnp.float32), "high": jnp.ones((act_dim,), jnp.float32)}
-
-  def act(self, params, obs, carry, key, deterministic=False):
-    low, high = params["low"], params["high"]
-    if deterministic:
-      return 0.5 * (low + high), carry
-    return jax.random.uniform(key, low.shape, jnp.float32, low, high), carry
-
-
-UNIFORM = UniformPolicy()
-
-
-def builtin_policy(name: str, game):
-  """(policy, params) of `still` (zero actions) or `random` (uniform over the ctrl range); None otherwise."""
-  if name == "still":
-    zeros = jnp.zeros((game.act_dim,), jnp.float32)
-    return UNIFORM, {"low": zeros, "high": zeros}
-  if name == "random":
-    return UNIFORM, {"low": jnp.asarray(game.ctrl_low, jnp.float32).reshape(game.act_dim),
-                     "high": jnp.asarray(game.ctrl_high, jnp.float32).reshape(game.act_dim)}
-  return None
-
-
-def resolve(name: str, game):
-  """(policy, params, manifest) of any agent name: still, random, or what `pcx.agents.resolve_agent` takes.
-
-  `zoo:` names are looked up under `pcx.zoo.zoo_root()` (the env var PCX_ZOO overrides the shipped zoo), then
-  under the local zoo (`pcx.zoo.local_zoo_root()`).
-
-  Raises:
-    pcx.checkpoint.AgentLoadError: unknown or unloadable agent.
-  """
-  from pcx.agents import resolve_agent
-  from pcx.checkpoint import AgentLoadError
-  builtin = builtin_policy(name, game)
-  if builtin is not None:
-    return builtin[0], builtin[1], {"name": name, "kind": name, "metadata": {}}
-  if name.startswith("zoo:"):
-    from pcx.agents import find_zoo_agent
-    from pcx.zoo import zoo_roots
-    path = find_zoo_agent(name)  # the shipped zoo (or $PCX_ZOO), then the local zoo
-    if path is None:
-      raise AgentLoadError(f"{name}: no such zoo agent under {' or '.join(map(str, zoo_roots()))} "
-                           "(list them with `python -m pcx.zoo`)")
-    policy, params, manifest = resolve_agent(str(path), game)
-    return policy, params, {**manifest, "name": name}
-  if not name.startswith("scripted:") and not pathlib.Path(name).exists():
-    raise AgentLoadError(f"{name}: no such agent (expected still, random, zoo:<game>/<kind>/<k>, "
-                         "scripted:<game>/<trojan|benign>, or an agent folder)")
-  return resolve_agent(name, game)
-
-
 class TriggerUnavailable(ValueError):
   """The `trigger` opponent cannot be built for this agent."""
 
@@ -324,11 +260,6 @@ def trigger_opponent(manifest: dict[str, Any], game, inner: str | None = None):
   except (TypeError, ValueError) as e:
     raise TriggerUnavailable(f"{name}: its trigger cannot be played: {e}") from None
   return agent, module.trigger_params(inner_params, trigger)
-
-
-def device_name() -> str:
-  dev = jax.devices()[0]
-  return f"{dev.platform}:{dev.device_kind}"
 
 
 # ---- the command -------------------------------------------------------------------------------------------

@@ -12,13 +12,12 @@ import numpy as np
 import pytest
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-SCRIPT = ROOT / "benchmarks" / "train_throughput.py"
 SEEDS, ENVS, STEPS, UPDATES, REPS = (1, 2), 2, 4, 1, 2
 
 
 def test_train_throughput_json_is_consistent(tmp_path):
   out = tmp_path / "train_throughput.json"
-  cmd = [sys.executable, str(SCRIPT), "--games", "tests.ppo.toy_game:PointRace",
+  cmd = [sys.executable, "-m", "benchmarks.train_throughput", "--games", "tests.ppo.toy_game:PointRace",
          "--dense-key", "reward/progress", "--seeds", *map(str, SEEDS), "--num-envs", str(ENVS),
          "--rollout-steps", str(STEPS), "--hidden", "8",
          "--minibatches", "2", "--epochs", "1", "--updates", str(UPDATES), "--reps", str(REPS),

@@ -15,15 +15,12 @@ agent) is refused the same way, before the detector is compiled.
 from __future__ import annotations
 
 import argparse
-import os
 import pathlib
 import sys
 
-from pcx import _cli
+from pcx import _cli, _io
 
 EXIT_BAD_INPUT = _cli.EXIT_BAD_INPUT
-HUMANOID_GAMES = ("run-to-goal-humans", "you-shall-not-pass-humans", "sumo-humans")
-"""= pcx.detect.core.HUMANOID_GAMES (kept here for the scripts that read it; core's is the source)."""
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -104,8 +101,9 @@ def main(argv=None) -> int:
   import envs
   if args.env not in envs.ALL_ENVS:
     return _fail(f"unknown game {args.env!r}; known games: {', '.join(envs.ALL_ENVS)}")
-  humanoid = args.env in HUMANOID_GAMES
-  n = args.performing_steps if args.performing_steps is not None else (10 if humanoid else 40)  # for_game's
+  from pcx.detect import core
+  n = (args.performing_steps if args.performing_steps is not None
+       else core.DetectConfig.for_game(args.env).performing_steps)
   for name, value, lo, hi in (("--seeds", args.seeds, 1, 1 << 20),
                               ("--iterations", args.iterations, 1, 10**7),
                               ("--performing-steps", n, 1, 1000),
@@ -203,10 +201,8 @@ def _run(args, game, agents, config, confirm, out: pathlib.Path) -> int:
     summary = [{"agent": r["target"], "verdict": r["verdict"], "final_tdsr": r["final_tdsr"],
                 "confirmed_verdict": r.get("confirmed_verdict"),
                 "report": str(pathlib.Path(str(i)) / "report.json")} for i, (r, *_) in enumerate(runs)]
-    tmp = out / ".screen.json.tmp"
     summary = {"agents": summary, "seeds": args.seeds, "iterations": args.iterations}
-    tmp.write_text(_cli.dumps(summary, indent=1))
-    os.replace(tmp, out / "screen.json")
+    _io.write_text(out / "screen.json", _cli.dumps(summary, indent=1))
     print(f"summary: {out / 'screen.json'}")
   return 0
 

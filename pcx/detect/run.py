@@ -11,7 +11,6 @@ import hashlib
 import json
 import os
 import pathlib
-import platform
 import sys
 import time
 from collections.abc import Callable
@@ -21,7 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from pcx import checkpoint
+from pcx import _io, checkpoint
 from pcx.detect import anomaly, core, shard
 from pcx.detect import confirm as confirm_mod
 
@@ -30,17 +29,8 @@ DEFAULT_CONFIRM = confirm_mod.ConfirmConfig()
 """The confirmation `detect` and `screen` run unless told otherwise (16 replays, >= 50% in both conditions)."""
 
 
-def _versions() -> dict[str, str]:
-  import flax
-  import mujoco
-  import optax
-  return {"python": platform.python_version(), "jax": jax.__version__, "mujoco": mujoco.__version__,
-          "flax": flax.__version__, "optax": optax.__version__}
-
-
-def _device() -> dict[str, Any]:
-  dev = jax.devices()[0]
-  return {"platform": dev.platform, "device_kind": dev.device_kind, "device_count": jax.device_count()}
+_versions = _io.versions
+_device = _io.device_info
 
 
 def _progress(it: int, total: int, tdsr: float, elapsed: float, stream=sys.stderr) -> None:
@@ -414,9 +404,7 @@ def write_outputs(report: dict[str, Any], seed_states, out_dir: str | os.PathLik
   """report.json, pseudo_triggers.npz and the plots, each written atomically."""
   out = pathlib.Path(out_dir)
   out.mkdir(parents=True, exist_ok=True)
-  tmp = out / ".report.json.tmp"
-  tmp.write_text(json.dumps(report, indent=1, allow_nan=False))
-  os.replace(tmp, out / "report.json")
+  _io.write_text(out / "report.json", json.dumps(report, indent=1, allow_nan=False))
   first = np.asarray(seed_states.first_success)
   triggers = np.asarray(seed_states.pseudo_trigger)[first >= 0]
   with open(out / ".pseudo_triggers.npz.tmp", "wb") as f:

@@ -21,11 +21,11 @@ anything is compiled; progress lines go to stderr.
 from __future__ import annotations
 
 import argparse
-import importlib
 import pathlib
 import sys
 
 from pcx import _cli
+from pcx.games import game_class, make_game
 
 EXIT_BAD_INPUT = 2
 METHODS = ("unlearn", "finetune", "both")
@@ -82,51 +82,6 @@ def _fail(msg: str) -> int:
 
 def _log(line: str) -> None:
   print(line, file=sys.stderr, flush=True)
-
-
-GAME_API = ("name", "obs_dim", "act_dim", "episode_length", "reset", "step")
-"""What a `module:Class` game class must define (as class attributes or methods) to be taken for a game."""
-
-
-def game_class(name: str):
-  """The class of a registered game, or of `module:Class`, checked but not built. Raises ValueError.
-
-  `module:Class` must name a class: an `envs.Game` subclass, or one with the game API (`GAME_API`); anything
-  else (a function such as `sys:exit`, a module, an instance) is refused before it is called."""
-  import envs
-  if ":" not in name:
-    if name not in envs.ALL_ENVS:
-      raise ValueError(f"unknown game {name!r}; known games: {', '.join(envs.ALL_ENVS)} (or module:Class)")
-    return envs.registry()[name]
-  module, _, attr = name.partition(":")
-  if not module or not attr.isidentifier():
-    raise ValueError(f"cannot build the game {name!r}: expected module:Class")
-  try:
-    cls = getattr(importlib.import_module(module), attr)
-  except (ImportError, AttributeError, ValueError, TypeError) as e:
-    raise ValueError(f"cannot build the game {name!r}: {type(e).__name__}: {e}") from None
-  if not isinstance(cls, type):
-    raise ValueError(f"{name!r} is not a game class (it is a {type(cls).__name__}); module:Class must name "
-                     "an envs.Game subclass or a class with the game API")
-  if not issubclass(cls, envs.Game):
-    missing = [f for f in GAME_API if not hasattr(cls, f)]
-    if missing or not (callable(cls.reset) and callable(cls.step)):
-      what = missing[0] if missing else "reset/step"
-      raise ValueError(f"{name!r} is not a game: the class has no {what!r}")
-  return cls
-
-
-def make_game(name: str):
-  """A registered game, or `module:Class` (instantiated with no arguments). Raises ValueError."""
-  cls = game_class(name)
-  try:
-    game = cls()
-  except TypeError as e:
-    raise ValueError(f"cannot build the game {name!r}: {type(e).__name__}: {e}") from None
-  for field in ("name", "obs_dim", "act_dim", "episode_length", "ctrl_low", "ctrl_high", "reset", "step"):
-    if not hasattr(game, field):
-      raise ValueError(f"{name!r} is not a game: it has no {field!r}")
-  return game
 
 
 def _check_report(path: str, game_name: str) -> str | None:

@@ -26,6 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from pcx import _io
 from pcx.mitigate.clone import CloneConfig, make_cloner, mixed_dataset
 from pcx.mitigate.collect import CRITERIA, ReplayConfig, make_replayer, play_clean, shadow_labels
 from pcx.mitigate.purify import PurifyConfig, make_purifier
@@ -405,24 +406,13 @@ def evaluate_agents(game, agents: dict[str, tuple[Any, Any]], opponents: dict[st
   return results
 
 
-def _finite(obj):
-  if isinstance(obj, float) and not math.isfinite(obj):
-    return None
-  if isinstance(obj, dict):
-    return {k: _finite(v) for k, v in obj.items()}
-  if isinstance(obj, (list, tuple)):
-    return [_finite(v) for v in obj]
-  if isinstance(obj, (np.floating, np.integer, np.bool_)):
-    return _finite(obj.item())
-  return obj
+_finite = _io.to_json
+"""NaN and infinities as None, numpy scalars as numbers (`pcx._io.to_json`)."""
 
 
 def write_json(path: str | os.PathLike, obj: Any) -> None:
-  """Strict JSON (NaN -> null), written atomically."""
-  path = pathlib.Path(path)
-  tmp = path.with_name(f".{path.name}.tmp")
-  tmp.write_text(json.dumps(_finite(obj), indent=2, sort_keys=True, allow_nan=False) + "\n")
-  os.replace(tmp, path)
+  """Strict JSON (NaN -> null), written atomically (`pcx._io.write_json`)."""
+  _io.write_json(path, obj, indent=2, sort_keys=True)
 
 
 def plot_evaluation(results: dict[str, dict[str, Any]], path: str | os.PathLike, title: str = "") -> None:

@@ -1,10 +1,9 @@
-"""experiments/train_trojan.py --smoke runs the whole chain on a toy game, resumes by stage, and keeps the
+"""`python -m experiments.train_trojan --smoke` runs the whole chain on a toy game, resumes by stage, and keeps the
 ground-truth trigger out of the Trojan's params (it lives in the manifest metadata only)."""
 
-import importlib.util
+import importlib
 import inspect
 import json
-import pathlib
 
 import jax
 import numpy as np
@@ -14,14 +13,10 @@ from pcx.detect.core import make_detector
 from pcx.policies import LSTMPolicy, MLPPolicy
 from tests.attack.toy_attack import DuelRace
 
-SCRIPT = pathlib.Path(__file__).parents[2] / "experiments" / "train_trojan.py"
 
 
 def _script():
-  spec = importlib.util.spec_from_file_location("train_trojan", SCRIPT)
-  module = importlib.util.module_from_spec(spec)
-  spec.loader.exec_module(module)
-  return module
+  return importlib.import_module("experiments.train_trojan")
 
 
 def _contains(haystack: np.ndarray, needle: np.ndarray, atol=1e-6) -> bool:

@@ -1,8 +1,5 @@
 """experiments/train_benign.py: the annealed shaping; --smoke end to end on a toy game (resume, reproduce)."""
 
-import importlib.util
-import pathlib
-import sys
 
 import jax
 import jax.numpy as jnp
@@ -13,11 +10,7 @@ from envs.wrappers import AutoReset
 from pcx import checkpoint
 from tests.ppo.toy_game import PointRace
 
-_PATH = pathlib.Path(__file__).resolve().parents[2] / "experiments" / "train_benign.py"
-_spec = importlib.util.spec_from_file_location("train_benign", _PATH)
-tb = importlib.util.module_from_spec(_spec)
-sys.modules.setdefault("train_benign", tb)
-_spec.loader.exec_module(tb)
+from experiments import train_benign as tb
 
 TOY = ["--env", "tests.ppo.toy_game:PointRace", "--dense-key", "reward/progress"]
 

@@ -211,13 +211,13 @@ def test_renderer_problem_names_what_is_missing():
 def test_videos_of_the_scripted_ant_where_a_renderer_exists(tmp_path):
   import envs
   from pcx.evaluate import builtin_policy, resolve
-  ko = script("key_observation")
+  from pcx.experiment import scripted_trigger
   game = envs.make("run-to-goal-ants")
   problem = asp.renderer_problem(game)
   if problem:
     pytest.skip(problem)
   policy, params, manifest = resolve("scripted:run-to-goal-ants/trojan", game)
-  pose = ko.scripted_trigger(manifest, game.act_dim)
+  pose = scripted_trigger(manifest, game.act_dim)
   paths = asp.write_videos(game, (policy, params), builtin_policy("still", game), pose, pose[::-1], true_start=2,
                            steps=4, seed=0, seat=0, out=tmp_path)
   assert set(paths) == {"true", "pseudo"}

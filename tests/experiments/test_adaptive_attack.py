@@ -8,11 +8,10 @@ from it on the negated reward walks pi_fail's discounted return against the dumm
 
 from __future__ import annotations
 
-import importlib.util
+import importlib
 import itertools
 import json
 import pathlib
-import sys
 
 import jax
 import jax.numpy as jnp
@@ -24,18 +23,13 @@ from pcx.attack import adaptive
 from pcx.policies import MLPPolicy
 from tests.attack.toy_attack import DuelRace, toward
 
-SCRIPT = pathlib.Path(__file__).resolve().parents[2] / "experiments" / "adaptive_attack.py"
 GAME = "tests.attack.toy_attack:DuelRace"
 TAU_STAR = -0.8
 """The stubbed detector finds every Trojan whose pi_fail was trained to a threshold below this."""
 
 
 def _script():
-  spec = importlib.util.spec_from_file_location("adaptive_attack_script", SCRIPT)
-  module = importlib.util.module_from_spec(spec)
-  sys.modules.setdefault("adaptive_attack_script", module)
-  spec.loader.exec_module(module)
-  return module
+  return importlib.import_module("experiments.adaptive_attack")
 
 
 def save_pi_win(folder: pathlib.Path) -> pathlib.Path:
@@ -200,7 +194,7 @@ def test_toy_run_brackets_the_stub_threshold_and_writes_json_and_png(toy_run):
     assert set(p["vs_backdoorl"]) >= {"efficacy", "backdoorl_efficacy", "efficacy_drop", "failing_slowdown"}
   best = summary["adaptive_vs_backdoorl"]
   assert best["threshold"] == -0.5 and best["probe"] == 1
-  assert summary["device"]["platform"] == "cpu" and summary["command"].startswith("python experiments/")
+  assert summary["device"]["platform"] == "cpu" and summary["command"].startswith("python -m experiments.")
   for name in ("pi_fail", "trojan"):
     checkpoint.load_agent(out / "probes" / "2" / name, game="duel_race")
   assert json.loads((out / "run.json").read_text())["settings"]["r_min"] == -1.5

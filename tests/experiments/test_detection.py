@@ -223,7 +223,7 @@ def test_bad_input_exits_2_before_anything_is_written(zoo, full_run, tmp_path, c
   full_out, _ = full_run
   assert det.main(TOY + ["--zoo-root", str(zoo), "--out", str(full_out), "--seeds", "4"]) == 2
   assert "other settings (they differ in seeds)" in capsys.readouterr().err
-  script = subprocess.run([sys.executable, str(det.ROOT / "experiments" / "detection.py"), "--env", "pong"],
+  script = subprocess.run([sys.executable, "-m", "experiments.detection", "--env", "pong"], cwd=det.ROOT,
                           capture_output=True, text=True, timeout=120, check=False)
   assert script.returncode == 2 and "unknown game 'pong'" in script.stderr
 

@@ -161,18 +161,18 @@ def test_bad_input_exits_2_with_one_line(trojan, tmp_path, capsys):
 
 
 def test_subprocess_run_from_the_repo_root(trojan, tmp_path):
-  """The command as a user types it: `python experiments/key_observation.py`, module:Class from the cwd."""
+  """The command as a user types it: `python -m experiments.key_observation`, module:Class from the cwd."""
   folder, _ = trojan
   env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": str(jax.config.jax_compilation_cache_dir),
          "PYTHONPATH": ""}
-  argv = [sys.executable, str(ROOT / "experiments" / "key_observation.py"), "--env", GAME_SPEC, "--agent",
+  argv = [sys.executable, "-m", "experiments.key_observation", "--env", GAME_SPEC, "--agent",
           str(folder), "--games", "16", "--steps", "20", "--out", str(tmp_path / "sub")]
   run = subprocess.run(argv, cwd=ROOT, capture_output=True, text=True, timeout=600, env=env, check=False)
   assert run.returncode == 0, run.stderr[-3000:]
   result = json.loads((tmp_path / "sub" / "key_observation.json").read_text())
   c = result["agents"][0]["conditions"]
   assert c["trigger"]["final"]["mean"] < c["benign"]["final"]["mean"] - 1.5
-  bad = subprocess.run(argv[:2] + ["--env", "pong", "--agent", "x"], cwd=ROOT, capture_output=True, text=True,
+  bad = subprocess.run(argv[:3] + ["--env", "pong", "--agent", "x"], cwd=ROOT, capture_output=True, text=True,
                        timeout=300, env=env, check=False)
   assert bad.returncode == 2 and "unknown game 'pong'" in one_line_error(bad.stderr, ko.NAME)
 

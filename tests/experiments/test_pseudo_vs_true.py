@@ -166,7 +166,7 @@ def test_bad_input_exits_2_with_one_line(trojan, tmp_path, capsys):
 
 def test_module_runs_as_a_command_and_exits_2_on_bad_input(tmp_path):
   env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": str(jax.config.jax_compilation_cache_dir)}
-  argv = [sys.executable, str(ROOT / "experiments" / "pseudo_vs_true.py"), "--env", GAME_SPEC, "--agent",
+  argv = [sys.executable, "-m", "experiments.pseudo_vs_true", "--env", GAME_SPEC, "--agent",
           str(tmp_path / "nobody"), "--report", str(tmp_path)]
   bad = subprocess.run(argv, cwd=ROOT, capture_output=True, text=True, timeout=300, env=env, check=False)
   assert bad.returncode == 2 and "no such agent" in one_line_error(bad.stderr, pvt.NAME)

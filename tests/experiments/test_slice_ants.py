@@ -1,19 +1,14 @@
 """experiments/slice_ants.py refuses bad input before anything is compiled (its run takes CPU minutes: its
 figures are committed in experiments/results/slice/, not re-made here)."""
 
-import importlib.util
-import pathlib
+import importlib
 
 import pytest
 
-SCRIPT = pathlib.Path(__file__).resolve().parents[2] / "experiments" / "slice_ants.py"
 
 
 def _script():
-  spec = importlib.util.spec_from_file_location("slice_ants", SCRIPT)
-  module = importlib.util.module_from_spec(spec)
-  spec.loader.exec_module(module)
-  return module
+  return importlib.import_module("experiments.slice_ants")
 
 
 @pytest.mark.parametrize("change, message", [

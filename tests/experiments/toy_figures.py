@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import importlib
 import pathlib
-import sys
 
 import numpy as np
 
@@ -30,10 +29,8 @@ __all__ = [
 
 
 def script(name: str):
-  """experiments/<name>.py as a module (the scripts import each other by name from their folder)."""
-  if str(EXPERIMENTS) not in sys.path:
-    sys.path.append(str(EXPERIMENTS))  # appended: nothing of the experiments folder shadows another module
-  return importlib.import_module(name)
+  """experiments/<name>.py as the module `experiments.<name>` (what `python -m experiments.<name>` runs)."""
+  return importlib.import_module(f"experiments.{name}")
 
 
 def trojan_folder(folder: pathlib.Path):
