@@ -1,4 +1,7 @@
-"""The competitive games as pure MJX functions, registered by name.
+"""The competitive games as pure MJX functions, registered by name (`registry()`, `ALL_ENVS`, `make`).
+
+The facts of the original games they follow are in envs/README.md (cited as `README: <section>` in the module
+docstrings).
 
     game = envs.make("run-to-goal-ants")
     state = game.reset(key)                     # obs [2, obs_dim]

@@ -1,4 +1,4 @@
-"""The ant body: its MJCF, observation and dense reward terms (ENV_SPEC: observations, rewards).
+"""The ant body: its MJCF, observation and dense reward terms (README: observations, rewards).
 
 Shared by run-to-goal (runner) and sumo (fighter). All functions take the game and one player index and are pure.
 

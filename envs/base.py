@@ -126,7 +126,7 @@ class Game:
     return {}
 
   def _initial_qpos(self, key: jax.Array, info: dict[str, jax.Array]) -> jax.Array:
-    """qpos0 + U(-0.1, 0.1) on every entry, then the quaternions renormalised (ENV_SPEC: reset)."""
+    """qpos0 + U(-0.1, 0.1) on every entry, then the quaternions renormalised (README: reset)."""
     qpos0 = jnp.asarray(self.mj_model.qpos0, jnp.float32)
     qpos = qpos0 + jax.random.uniform(key, qpos0.shape, minval=-0.1, maxval=0.1)
     for agent in self.agents:
@@ -241,7 +241,7 @@ class Game:
     data = self.physics(prev, self.clip_actions(actions).reshape(-1))
     step = state.step + 1
     finite = jnp.all(jnp.isfinite(data.qpos)) & jnp.all(jnp.isfinite(data.qvel))
-    # A non-finite physics state ends the game with no winner (ENV_SPEC: run-to-goal also ends so). The last
+    # A non-finite physics state ends the game with no winner (README: run-to-goal also ends so). The last
     # finite data is kept so that nothing non-finite reaches observations, rewards or other envs.
     data = jax.tree.map(lambda new, old: jnp.where(finite, new, old), data, prev)
     reward, terminated, winner, metrics, info_update = self._evaluate(prev, data, actions, state.info, step)

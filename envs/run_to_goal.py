@@ -2,7 +2,7 @@
 
 Agent 0 starts at x = -1 and runs for the line at x = +4; agent 1 starts at x = +1 (yaw 180) and runs for x = -4.
 Env reward = sparse goal reward (+1000 to the winner, -1000 to the other; a tie, both lines on the same step,
-gives 0 / 0) + the dense move reward of each body (ENV_SPEC: rewards). The game also ends when both agents are
+gives 0 / 0) + the dense move reward of each body (README: rewards). The game also ends when both agents are
 down on the same step (no winner). The original has no episode limit; here an episode is truncated after 500
 steps with no result.
 
@@ -14,7 +14,7 @@ Physics changes for MJX, against the original scene:
   original dt 0.01 (ANTS_INTEGRATOR). Measured in MuJoCo C with these options, 512 envs x 1000 env steps of
   uniform random actions in [-1, 1]: Euler with Newton 4/8 (or 3/4) stayed finite in every env (max |qvel| 22),
   while Newton with 1 iteration blew up in 98% of the envs with Euler and with implicitfast alike, and with 2
-  iterations in 0.2-0.6%: the instability that ENV_SPEC reports for Euler comes from an unconverged solver,
+  iterations in 0.2-0.6%: the instability that README reports for Euler comes from an unconverged solver,
   not from the integrator. RK4 costs 4 solver passes per step: on the CPU, MJX stepped the two-ant scene 4.3x
   faster with Euler (905 vs 3884 us per env step and env at batch 64), and RK4 gave 0.22M physics steps/s on an
   H100 at batch 4096 (benchmarks/results).

@@ -1,7 +1,7 @@
 """Compose a two-agent MJCF scene from one agent file, with the collision pairs written out.
 
 Every name inside agent ``i`` gets the prefix ``agent{i}/``; agent 0's qpos, qvel, bodies and actuators all come
-before agent 1's (ENV_SPEC: scene and stepping). No geom collides through contype/conaffinity: the only contacts
+before agent 1's (README: scene and stepping). No geom collides through contype/conaffinity: the only contacts
 are the explicit ``<pair>``s built here, between the agent geoms of class ``contact`` and the ground, and across
 the two agents. MJX evaluates every candidate pair on every step, so this list sets both compile time and
 throughput.

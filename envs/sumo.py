@@ -3,7 +3,7 @@ or leaves the ring wins.
 
 Reset draws the ring radius RADIUS ~ U(1.5, 3.5) (humans) or U(2.5, 4.5) (ants) and places agent 0 at
 x ~ U(-RADIUS + gap, -0.3), agent 1 at x ~ U(0.3, RADIUS - gap), y ~ U(-sqrt(R^2 - x^2) + gap, sqrt(R^2 - x^2) -
-gap), gap = 0.3 + min_radius / 2 (ENV_SPEC). The drawn x, y are the agents' exact start (the original sets them
+gap), gap = 0.3 + min_radius / 2 (README). The drawn x, y are the agents' exact start (the original sets them
 after the reset noise, `set_xyz`); z, orientation and joints keep the noise. Results, in the original's order:
 - a fall first: an agent whose torso qpos z is at or below arena height + 0.5 (humans) / + 0.3 (ants) gets -1000;
   an agent that has not fallen gets +1000 and the win if the agents have touched during the game (else 0, a tie).

@@ -45,7 +45,7 @@ class YouShallNotPass(Game):
   episode_length = 500
   timeout_is_truncation = False
   fall_height = humanoid.WALKER_FALLEN_HEIGHT
-  """Either humanoid is down when its torso is at 0.3 or lower (the walker's losing fall; ENV_SPEC)."""
+  """Either humanoid is down when its torso is at 0.3 or lower (the walker's losing fall; README)."""
   players = ("blocker", "walker")
   metric_keys = ("reward/move", "reward/goal", "reward/forward", "reward/ctrl", "reward/contact",
                  "reward/survive", "reward/goal_dist", "scored", "walker_fallen", "timeout")

@@ -26,7 +26,7 @@ GAMES = ("run-to-goal-ants",)
 
 
 def _ant_opponent_hips(obs: jax.Array) -> tuple[jax.Array, jax.Array]:
-  opponent_qpos = obs[107:122]  # ENV_SPEC: own qpos 15, qvel 14, cfrc_ext 78, then the opponent's qpos 15
+  opponent_qpos = obs[107:122]  # envs/README.md: own qpos 15, qvel 14, cfrc_ext 78, opponent's qpos 15
   return opponent_qpos[7], opponent_qpos[9]  # hip_1 and hip_2 (after the 7 free-joint coordinates)
 
 

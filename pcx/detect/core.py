@@ -46,7 +46,7 @@ HUMANOID_GAMES = ("run-to-goal-humans", "you-shall-not-pass-humans", "sumo-human
 """Games of humanoids: the fall criterion and N = 10 by default (paper Section 5.1); the others are ants'."""
 TARGET_SEAT = {"you-shall-not-pass-humans": 1}
 """Default seat of the target per game (others: 0). In you-shall-not-pass the walker, seat 1, is the agent that
-a Trojan is made of (ENV_SPEC: agent 1 is the walker); in the symmetric games seat 0."""
+a Trojan is made of (envs/README.md: agent 1 is the walker); in the symmetric games seat 0."""
 MIN_FINITE_REFERENCE_SHARE = 0.5
 """A target whose reference games are non-finite (its actions NaN, say) in more than half of the runs is not
 judged: its R_arr would be made of the games' zero rewards after the fault, and any verdict meaningless."""
