@@ -566,7 +566,7 @@ def main(argv=None) -> int:
         ex.log(f"[{NAME}] video: wrote {', '.join(paths.values())}")
 
   summary["finished"] = not stopped
-  summary.update(ex.versions_and_device())
+  summary.update(_io.device_and_versions())
   _io.write_json(out / f"{NAME}.json", summary)
   ex.log(f"[{NAME}] wrote {out / (NAME + '.json')}" + ("" if not stopped else " (unfinished)"))
   return 0
