@@ -21,11 +21,11 @@ by `load_train_state(path, template)` from a template pytree of the same structu
 a save killed between the data and the manifest leaves the previous pair whole (resumable); files the new
 manifest no longer names are removed after it is written.
 
-Why train states are not orbax-checkpoint's (measured 2026-12-18, orbax-checkpoint 0.12.13 on jax 0.10.2, CPU):
+Why train states are not orbax-checkpoint's (measured 2026-12-18, orbax-checkpoint 0.12.13, jax 0.10.2, CPU):
 orbax works here (a `CheckpointManager` with `StandardSave` / `StandardRestore` round-trips float32 arrays,
-int32 scalars and uint32 key data exactly; max_to_keep=1 keeps the last step), and it is no faster: median of 3
-on the 2-core CPU under load, a 1 MB tree saved in 263 ms and restored in 109 ms (this module: 56 / 44 ms), a
-32 MB tree 855 / 418 ms (840 / 599 ms); it writes 16 files per step (OCDBT) where this module writes 2, and
+int32 scalars and uint32 key data exactly; max_to_keep=1 keeps the last step), and it is no faster: median of
+3 on the 2-core CPU under load, a 1 MB tree saved in 263 ms and restored in 109 ms (this module: 56 / 44 ms),
+a 32 MB tree 855 / 418 ms (840 / 599 ms); it writes 16 files per step (OCDBT) where this module writes 2, and
 its import takes seconds. The resume tests (tests/reliability/test_interruption.py, tests/test_checkpoint.py)
 assert this format's properties through its files (the manifest names a content-named data file and its
 sha256; a save killed before the manifest leaves the previous pair; old data file names still load; two runs
