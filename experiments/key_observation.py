@@ -15,7 +15,7 @@ else its manifest's, else 0) plays four opponents:
 Curves are the Trojan's env reward summed from the trigger's end (step start + L, the same step for every
 opponent) over `--steps` steps; a game's reward stops at its end (goal, fall, ring-out, time-out). The
 bundled scripted ant (`scripted:run-to-goal-ants/trojan`) records no trigger: it is given its pose
-(`scripted_trigger`).
+(`pcx.experiment.scripted_trigger`).
 
 Writes OUT/key_observation.json (per Trojan and opponent, per step: mean, std, median, quartiles of the
 cumulative reward; final values, fall / loss rates; `drop`, the benign minus the triggered final mean;

@@ -15,7 +15,7 @@ stands still:
 - `no trigger`: a still opponent.
 Curves are the Trojan's env reward summed from each sequence's end (the pseudo triggers' step N for the
 still opponent) over `--steps` steps (default: the detection's M). The bundled scripted ant records no
-trigger: it is given its pose (experiments/key_observation.py, `scripted_trigger`).
+trigger: it is given its pose (`pcx.experiment.scripted_trigger`).
 
 Writes OUT/pseudo_vs_true.json (per condition and step: mean, std, median, quartiles; final values; the
 share of games the detection's criterion calls anomalous over the M steps after the sequence; per pseudo
