@@ -1,6 +1,6 @@
 """The toy games of the tests and of the docs' CPU examples, registered in one place.
 
-Each is a tiny analytic two-player game with the game API (`pcx.games.GAME_API`: name, sizes, `reset`, `step`),
+Each is a tiny analytic two-player game with the game API (`pcx.games.GAME_API`: name, sizes, reset, step),
 compiled in seconds, where a registered MuJoCo game would take minutes on a CPU. The commands take them as
 `--env module:Class` (`TOY_GAMES` gives each one's spec, e.g. `tests.attack.toy_attack:DuelRace`); the tests
 import the classes from here or from their modules. tests/envs/test_toys.py checks that every toy game built

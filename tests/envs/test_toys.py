@@ -3,7 +3,6 @@ and every toy `module:Class` game named in the code and docs is registered there
 
 import pathlib
 import re
-import subprocess
 
 import jax
 import jax.numpy as jnp
@@ -13,6 +12,8 @@ import pytest
 from tests import toys
 
 ROOT = pathlib.Path(__file__).resolve().parents[2]
+SOURCES = ("envs", "pcx", "experiments", "benchmarks", "tests")
+"""The folders whose code and docs may name a toy game (results and runs are not searched)."""
 
 
 @pytest.mark.parametrize("name", sorted(toys.TOY_GAMES))
@@ -28,13 +29,11 @@ def test_toy_game_builds_by_its_spec_and_plays_a_step(name):
 
 
 def test_every_toy_game_named_in_code_and_docs_is_registered():
-  files = subprocess.run(["git", "ls-files", "*.py", "*.md"], cwd=ROOT, capture_output=True, text=True,
-                         check=True).stdout.split()
+  files = [ROOT / "README.md"] + [f for folder in SOURCES for f in sorted((ROOT / folder).rglob("*"))
+                                  if f.suffix in (".py", ".md") and "results" not in f.parts]
   named = set()
   for f in files:
-    if f.startswith("experiments/results/"):
-      continue
-    named |= set(re.findall(r"\btests(?:\.[a-z_]+)+:[A-Z][A-Za-z]*", (ROOT / f).read_text(errors="replace")))
+    named |= set(re.findall(r"\btests(?:\.[a-z_]+)+:[A-Z][A-Za-z]*", f.read_text(errors="replace")))
   assert named, "no toy game named anywhere: the pattern is wrong"
   unknown = named - set(toys.TOY_GAMES.values()) - set(toys.NOT_GAMES)
   assert not unknown, f"toy games named but not in tests/toys.py: {sorted(unknown)}"
