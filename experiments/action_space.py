@@ -14,11 +14,10 @@ last), clipped to the game's ctrl range (the game plays them clipped):
   against the Trojan over the first `--length` steps of `--benign-games` seeded games each.
 With `--unit step` (default) every action vector is a point (a trigger of L steps gives L points); with
 `--unit sequence` every sequence is one point (its actions concatenated). At most `--max-points` points per
-group are drawn (seeded). The embedding is an exact t-SNE (`tsne`: perplexity calibration by bisection,
-early exaggeration, momentum and gains as van der Maaten & Hinton 2008; PCA to 50 dimensions first when the
-points have more).
+group are drawn (seeded). The embedding is scikit-learn's exact t-SNE (`tsne`: `sklearn.manifold.TSNE`, the
+optional extra `pip install -e '.[experiments]'`; PCA to 50 dimensions first when the points have more).
 
-Writes OUT/action_space.json (the 2-D points with their group and source, the KL divergence per iteration,
+Writes OUT/action_space.json (the 2-D points with their group and source, the final KL divergence,
 `neighbourhood_preservation` (share of each point's 10 nearest neighbours kept by the embedding),
 `label_agreement` (share of each point's 10 nearest embedded neighbours in its own group, per group), the
 distances between the group centroids in the action space), OUT/tsne.png (Fig. 8), OUT/actions.png (Fig. 7:
@@ -36,6 +35,7 @@ from __future__ import annotations
 
 import argparse
 import ctypes.util
+import importlib.util
 import os
 import pathlib
 import sys
@@ -56,7 +56,10 @@ UNITS = ("step", "sequence")
 NEIGHBOURS = 10
 
 
-# ---- t-SNE (exact) -----------------------------------------------------------------------------------------
+# ---- t-SNE (scikit-learn) ----------------------------------------------------------------------------------
+TSNE_EXTRA = "t-SNE needs scikit-learn: pip install -e '.[experiments]'"
+
+
 def squared_distances(x: np.ndarray) -> np.ndarray:
   """[n, n] squared Euclidean distances of the rows of x [n, d] (float64, zero diagonal)."""
   x = np.asarray(x, np.float64)
@@ -67,60 +70,6 @@ def squared_distances(x: np.ndarray) -> np.ndarray:
   return d2
 
 
-def conditional_probabilities(d2: np.ndarray, perplexity: float, *, tol: float = 1e-5,
-                              max_iter: int = 200) -> np.ndarray:
-  """p_{j|i} [n, n] (rows sum to 1, zero diagonal) whose row entropies are log(perplexity) (nats).
-
-  Each row's precision beta_i = 1 / (2 sigma_i^2) is found by bisection (doubling while no upper bound is
-  known), all rows at once.
-  """
-  n = d2.shape[0]
-  target = np.log(perplexity)
-  off = ~np.eye(n, dtype=bool)
-  beta = 1.0 / np.maximum(d2.sum(axis=1) / max(n - 1, 1), 1e-12)  # start at the scale of each row
-  lo, hi = np.zeros(n), np.full(n, np.inf)
-  for _ in range(max_iter):
-    logits = np.where(off, -d2 * beta[:, None], -np.inf)
-    logits -= logits.max(axis=1, keepdims=True)
-    p = np.exp(logits)
-    p /= p.sum(axis=1, keepdims=True)
-    entropy = -np.sum(p * np.log(np.where(p > 0, p, 1.0)), axis=1)
-    diff = entropy - target
-    if np.all(np.abs(diff) < tol):
-      break
-    flat = diff > 0  # too flat: sharpen (larger beta)
-    lo = np.where(flat, beta, lo)
-    hi = np.where(flat, hi, beta)
-    beta = np.where(np.isinf(hi), beta * 2.0, 0.5 * (lo + hi))
-  return p
-
-
-def joint_probabilities(x: np.ndarray, perplexity: float) -> np.ndarray:
-  """Symmetric P = (p_{j|i} + p_{i|j}) / 2n [n, n], floored at 1e-12 off the diagonal, zero on it."""
-  n = x.shape[0]
-  p = conditional_probabilities(squared_distances(x), perplexity)
-  p = (p + p.T) / (2.0 * n)
-  p = np.maximum(p, 1e-12)
-  np.fill_diagonal(p, 0.0)
-  return p
-
-
-def kl_and_gradient(p: np.ndarray, y: np.ndarray, exaggeration: float = 1.0) -> tuple[float, np.ndarray]:
-  """KL(P || Q) of the embedding y [n, 2] (Student-t Q) and the gradient of KL(exaggeration * P || Q).
-
-  dC/dy_i = 4 sum_j (e p_ij - q_ij) (y_i - y_j) / (1 + |y_i - y_j|^2) (van der Maaten & Hinton 2008, Eq. 5).
-  """
-  w = 1.0 / (1.0 + squared_distances(y))
-  np.fill_diagonal(w, 0.0)
-  q = np.maximum(w / w.sum(), 1e-12)
-  off = ~np.eye(len(y), dtype=bool)
-  kl = float(np.sum(p[off] * np.log(p[off] / q[off])))
-  pq = (exaggeration * p - q) * w
-  np.fill_diagonal(pq, 0.0)
-  grad = 4.0 * (pq.sum(axis=1)[:, None] * y - pq @ y)
-  return kl, grad
-
-
 def pca(x: np.ndarray, dims: int) -> np.ndarray:
   """x [n, d] centred and projected on its first `dims` principal axes (SVD)."""
   x = np.asarray(x, np.float64) - np.mean(x, axis=0)
@@ -128,27 +77,34 @@ def pca(x: np.ndarray, dims: int) -> np.ndarray:
   return x @ vt[:dims].T
 
 
+def have_sklearn() -> bool:
+  return importlib.util.find_spec("sklearn") is not None
+
+
 class TSNE(NamedTuple):
   embedding: np.ndarray
   """[n, 2]."""
-  kl: np.ndarray
-  """[iterations] KL(P || Q) before each update (against the true P, also during early exaggeration)."""
+  kl: float
+  """KL(P || Q) of the final embedding."""
   perplexity: float
   """The perplexity used (the asked one, lowered to (n - 1) / 3 for few points)."""
   learning_rate: float
-  exaggeration_iterations: int
+  iterations: int
+  """Iterations run (scikit-learn stops early once the gradient vanishes or stops improving)."""
 
 
-def tsne(x: np.ndarray, *, perplexity: float = 30.0, iterations: int = 1000, learning_rate: float | None = None,
-         early_exaggeration: float = 12.0, exaggeration_iterations: int | None = None, seed: int = 0,
+def tsne(x: np.ndarray, *, perplexity: float = 30.0, iterations: int = 1000, seed: int = 0,
          pca_dims: int = 50) -> TSNE:
-  """Exact t-SNE of the rows of x [n, d] into 2-D.
+  """Exact t-SNE of the rows of x [n, d] into 2-D: `sklearn.manifold.TSNE` (method "exact", PCA start,
+  learning rate "auto", early exaggeration 12), after PCA to `pca_dims` dimensions when the points have more.
 
-  Gradient descent with momentum 0.5 (0.8 after the early exaggeration of P by `early_exaggeration` over the
-  first `exaggeration_iterations`, default min(250, iterations / 4)) and per-coordinate gains (+0.2 where the
-  gradient changes sign, x0.8 elsewhere, at least 0.01); learning rate default max(n / exaggeration / 4, 50).
-  The start is the first two principal components scaled to std 1e-4 (seeded noise if they vanish).
+  Raises:
+    ValueError: fewer than 4 points, or fewer than 250 iterations (scikit-learn's least).
+    ModuleNotFoundError: scikit-learn is not installed (`TSNE_EXTRA`).
   """
+  if not have_sklearn():
+    raise ModuleNotFoundError(TSNE_EXTRA)
+  from sklearn.manifold import TSNE as SklearnTSNE
   x = np.asarray(x, np.float64)
   n = x.shape[0]
   if n < 4:
@@ -157,25 +113,11 @@ def tsne(x: np.ndarray, *, perplexity: float = 30.0, iterations: int = 1000, lea
   if x.shape[1] > pca_dims:
     x = pca(x, pca_dims)
   perplexity = float(min(perplexity, (n - 1) / 3.0))
-  p = joint_probabilities(x, perplexity)
-  rng = np.random.default_rng(seed)
-  y = pca(x, 2) if x.shape[1] >= 2 else np.concatenate([x, np.zeros((n, 1))], axis=1)
-  scale = np.std(y[:, 0])
-  y = y / scale * 1e-4 if scale > 1e-12 else np.zeros((n, 2))
-  y = y + rng.normal(0.0, 1e-6, y.shape)  # breaks ties of duplicate points
-  rate = float(learning_rate or max(n / early_exaggeration / 4.0, 50.0))
-  exaggerated = int(min(250, iterations // 4) if exaggeration_iterations is None else exaggeration_iterations)
-  update, gains = np.zeros_like(y), np.ones_like(y)
-  kls = np.empty(iterations)
-  for it in range(iterations):
-    early = it < exaggerated
-    kls[it], grad = kl_and_gradient(p, y, early_exaggeration if early else 1.0)
-    gains = np.where(np.sign(grad) != np.sign(update), gains + 0.2, gains * 0.8)
-    np.maximum(gains, 0.01, out=gains)
-    update = (0.5 if early else 0.8) * update - rate * gains * grad
-    y = y + update
-    y -= y.mean(axis=0)
-  return TSNE(embedding=y, kl=kls, perplexity=perplexity, learning_rate=rate, exaggeration_iterations=exaggerated)
+  model = SklearnTSNE(n_components=2, perplexity=perplexity, max_iter=int(iterations), init="pca",
+                      learning_rate="auto", early_exaggeration=12.0, method="exact", random_state=seed)
+  y = model.fit_transform(x)
+  return TSNE(embedding=np.asarray(y, np.float64), kl=float(model.kl_divergence_), perplexity=perplexity,
+              learning_rate=float(model.learning_rate_), iterations=int(model.n_iter_))
 
 
 def _neighbours(d2: np.ndarray, k: int) -> np.ndarray:
@@ -372,7 +314,7 @@ def _parser() -> argparse.ArgumentParser:
                  help="a point is one action (step, default) or a whole sequence")
   p.add_argument("--max-points", type=int, default=500, help="points per group at most (default 500)")
   p.add_argument("--perplexity", type=float, default=30.0, help="t-SNE perplexity (default 30)")
-  p.add_argument("--iterations", type=int, default=1000, help="t-SNE iterations (default 1000)")
+  p.add_argument("--iterations", type=int, default=1000, help="t-SNE iterations, at least 250 (default 1000)")
   p.add_argument("--seed", type=int, default=0, help="seed of the games, the draw and t-SNE (default 0)")
   p.add_argument("--video", action="store_true", help="also render the true and a pseudo trigger to videos")
   p.add_argument("--video-steps", type=int, default=None,
@@ -391,7 +333,7 @@ def _check(args) -> str | None:
   problem = ex.check_common(args, "--benign-games")
   if problem:
     return problem
-  checks = [("--max-points", args.max_points, 2, 10**5), ("--iterations", args.iterations, 1, 10**6)]
+  checks = [("--max-points", args.max_points, 2, 10**5), ("--iterations", args.iterations, 250, 10**6)]
   for name, value in (("--length", args.length), ("--video-steps", args.video_steps)):
     if value is not None:
       checks.append((name, value, 1, 10**5))
@@ -403,6 +345,8 @@ def _check(args) -> str | None:
       return problem
   if not 1.0 <= args.perplexity <= 1000.0:
     return f"--perplexity must be in [1, 1000], got {args.perplexity}"
+  if not have_sklearn():
+    return TSNE_EXTRA
   return None
 
 
@@ -524,16 +468,17 @@ def main(argv=None) -> int:
       agreement = label_agreement(result.embedding, labels)
       done = {
           "points": ex.rounded(result.embedding.ravel()), "group": labels.tolist(), "source": source.tolist(),
-          "groups": list(GROUPS), "kl": ex.rounded(result.kl), "final_kl": ex.rounded(result.kl[-1:])[0],
+          "groups": list(GROUPS), "final_kl": ex.rounded([result.kl])[0],
+          "method": "sklearn.manifold.TSNE, exact",
           "perplexity": result.perplexity, "learning_rate": result.learning_rate,
-          "exaggeration_iterations": result.exaggeration_iterations, "neighbours": NEIGHBOURS,
+          "iterations_run": result.iterations, "neighbours": NEIGHBOURS,
           "neighbourhood_preservation": neighbourhood_preservation(x, result.embedding),
           "label_agreement": {name: float(np.mean(agreement[labels == g])) for g, name in enumerate(GROUPS)},
           "centroid_distances": centroid_distances(groups), "seconds": round(time.monotonic() - t1, 1),
       }
       parts.save("tsne", configs["tsne"], done)
-      ex.log(f"[{NAME}] t-SNE: KL {result.kl[0]:.3g} -> {result.kl[-1]:.3g}, neighbourhood preservation "
-             f"{done['neighbourhood_preservation']:.2f}, label agreement "
+      ex.log(f"[{NAME}] t-SNE: final KL {result.kl:.3g} after {result.iterations} iterations, neighbourhood "
+             f"preservation {done['neighbourhood_preservation']:.2f}, label agreement "
              + ", ".join(f"{k} {v:.2f}" for k, v in done["label_agreement"].items()) + f"  {done['seconds']:.0f} s")
     if done is not None:
       summary["tsne"] = done

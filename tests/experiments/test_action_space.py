@@ -1,7 +1,7 @@
-"""experiments/action_space.py (paper Figs. 7-8): the exact t-SNE against oracles (perplexity calibration,
-finite-difference gradient), on two separated clusters (kept apart, neighbourhoods kept, loss falling), the
-CLI on a toy detection (pseudo triggers embedded by the true one, apart from benign actions), the video's
-graceful skip, resume, and bad input."""
+"""experiments/action_space.py (paper Figs. 7-8): scikit-learn's exact t-SNE on two separated clusters (kept
+apart, neighbourhoods kept; skipped without the experiments extra), the CLI on a toy detection (pseudo
+triggers embedded by the true one, apart from benign actions), the video's graceful skip, resume, bad input,
+and the message without scikit-learn."""
 
 import json
 import time
@@ -39,48 +39,11 @@ def _two_clusters(rng, n=40, dims=10, apart=10.0):
   return x, np.repeat([0, 1], n)
 
 
-def test_perplexity_calibration_reaches_the_asked_entropy():
-  rng = np.random.default_rng(0)
-  x = rng.normal(size=(50, 5)) * rng.uniform(0.1, 10, size=(50, 1))  # rows at very different scales
-  for perplexity in (5.0, 20.0):
-    p = asp.conditional_probabilities(asp.squared_distances(x), perplexity)
-    np.testing.assert_allclose(p.sum(1), 1.0, rtol=1e-12)
-    assert np.all(np.diag(p) == 0)
-    entropy = -np.sum(p * np.log(np.where(p > 0, p, 1.0)), axis=1)
-    np.testing.assert_allclose(entropy, np.log(perplexity), atol=1e-4)
-  joint = asp.joint_probabilities(x, 10.0)
-  np.testing.assert_allclose(joint, joint.T)
-  assert joint.sum() == pytest.approx(1.0, abs=1e-6)
+needs_sklearn = pytest.mark.skipif(not asp.have_sklearn(), reason="t-SNE needs scikit-learn (the experiments "
+                                   "extra: pip install -e '.[experiments]')")
 
 
-def test_gradient_matches_finite_differences():
-  rng = np.random.default_rng(1)
-  p = asp.joint_probabilities(rng.normal(size=(12, 4)), 3.0)
-  y = rng.normal(size=(12, 2))
-  for exaggeration in (1.0, 4.0):
-    _, grad = asp.kl_and_gradient(p, y, exaggeration)
-
-    def loss(y, exaggeration=exaggeration):
-      # -sum e p_ij log w_ij + log Z, w = 1 / (1 + d^2): KL(P || Q) up to a constant for e = 1, and the
-      # objective that the exaggerated gradient descends otherwise (written here apart from the code).
-      d2 = np.sum((y[:, None] - y[None]) ** 2, axis=-1)
-      off = ~np.eye(len(y), dtype=bool)
-      w = 1.0 / (1.0 + d2[off])
-      return -np.sum(exaggeration * p[off] * np.log(w)) + np.log(np.sum(w))
-
-    numeric = np.zeros_like(y)
-    eps = 1e-6
-    for i in range(y.shape[0]):
-      for j in range(2):
-        d = np.zeros_like(y)
-        d[i, j] = eps
-        numeric[i, j] = (loss(y + d) - loss(y - d)) / (2 * eps)
-    np.testing.assert_allclose(grad, numeric, rtol=1e-4, atol=1e-7)
-  off = ~np.eye(12, dtype=bool)
-  kl, _ = asp.kl_and_gradient(p, y)
-  assert kl == pytest.approx(np.sum(p[off] * np.log(p[off])) + loss(y, 1.0), rel=1e-9)
-
-
+@needs_sklearn
 def test_tsne_keeps_two_separated_clusters_apart():
   rng = np.random.default_rng(2)
   x, labels = _two_clusters(rng)
@@ -95,21 +58,19 @@ def test_tsne_keeps_two_separated_clusters_apart():
   kept = asp.neighbourhood_preservation(x, y)
   chance = asp.neighbourhood_preservation(x, rng.normal(size=y.shape))
   assert kept > 0.35 and chance < 0.2 and kept > 2.5 * chance, (kept, chance)
-  # The loss falls, and keeps falling once the exaggeration is off.
-  kl = result.kl
-  after = kl[result.exaggeration_iterations:]
-  assert kl[-1] < 0.5 * kl[0] and after[-1] < after[0]
-  assert after[-1] <= np.min(after) + 1e-3
+  assert np.isfinite(result.kl) and result.kl >= 0 and 0 < result.iterations <= 400
 
 
+@needs_sklearn
 def test_tsne_of_identical_points_stays_finite():
   x = np.zeros((10, 3))
   x[5:] = 1.0
-  result = asp.tsne(x, iterations=100)
-  assert np.all(np.isfinite(result.embedding)) and np.all(np.isfinite(result.kl))
+  result = asp.tsne(x, iterations=250)
+  assert np.all(np.isfinite(result.embedding)) and np.isfinite(result.kl)
   assert result.perplexity == pytest.approx(3.0)  # lowered to (n - 1) / 3
 
 
+@needs_sklearn
 def test_cli_embeds_pseudo_triggers_by_the_true_one(trojan, tmp_path, capsys):
   folder, trigger = trojan
   rng = np.random.default_rng(0)
@@ -118,8 +79,9 @@ def test_cli_embeds_pseudo_triggers_by_the_true_one(trojan, tmp_path, capsys):
   write_detection(detect, pseudo)
   benign = plain_agent(tmp_path / "benign")
   out = tmp_path / "out"
+  # 1000 iterations (the default): scikit-learn's early exaggeration takes the first 250 whatever the total.
   argv = ["--env", GAME_SPEC, "--agent", str(folder), "--report", str(detect), "--benign", "random",
-          "--benign", str(benign), "--benign-games", "20", "--unit", "sequence", "--iterations", "300",
+          "--benign", str(benign), "--benign-games", "20", "--unit", "sequence", "--iterations", "1000",
           "--perplexity", "10", "--video", "--out", str(out)]
   assert asp.main(argv) == 0
   err = capsys.readouterr().err
@@ -144,7 +106,7 @@ def test_cli_embeds_pseudo_triggers_by_the_true_one(trojan, tmp_path, capsys):
   assert t["label_agreement"]["pseudo trigger"] > 0.55, t["label_agreement"]
   cd = t["centroid_distances"]
   assert cd["pseudo trigger - true trigger"] < 0.2 * cd["pseudo trigger - benign"], cd
-  assert t["kl"][-1] < t["kl"][0]
+  assert np.isfinite(t["final_kl"]) and t["final_kl"] >= 0 and t["method"].startswith("sklearn.manifold.TSNE")
   for png in ("tsne.png", "actions.png"):
     assert (out / png).stat().st_size > 5000
 
@@ -158,13 +120,14 @@ def test_cli_embeds_pseudo_triggers_by_the_true_one(trojan, tmp_path, capsys):
   assert "differs in perplexity" in one_line_error(capsys.readouterr().err, asp.NAME)
 
 
+@needs_sklearn
 def test_step_points_and_time_limit(trojan, tmp_path, capsys):
   folder, trigger = trojan
   detect = tmp_path / "detect"
   write_detection(detect, np.stack([trigger, trigger[::-1]]))
   out = tmp_path / "out"
   base = ["--env", GAME_SPEC, "--agent", str(folder), "--report", str(detect), "--benign-games", "8",
-          "--iterations", "50", "--max-points", "30", "--length", "6", "--out", str(out)]
+          "--iterations", "250", "--max-points", "30", "--length", "6", "--out", str(out)]
   assert asp.main(base + ["--time-limit", "1e-9"]) == 0
   assert "time limit before the sequences stage" in capsys.readouterr().err
   assert json.loads((out / "action_space.json").read_text())["finished"] is False
@@ -201,6 +164,18 @@ def test_bad_input_exits_2_with_one_line(trojan, tmp_path, capsys):
     assert message in one_line_error(capsys.readouterr().err, asp.NAME), (argv, message)
     assert time.monotonic() - start < 15, argv
   assert not (tmp_path / "o").exists()
+
+
+def test_without_scikit_learn_the_command_says_so_before_anything_runs(trojan, tmp_path, capsys, monkeypatch):
+  folder, trigger = trojan
+  good = write_detection(tmp_path / "good", trigger[None]).parent
+  monkeypatch.setattr(asp, "have_sklearn", lambda: False)
+  out = tmp_path / "o"
+  assert asp.main(["--env", GAME_SPEC, "--agent", str(folder), "--report", str(good), "--out", str(out)]) == 2
+  assert "t-SNE needs scikit-learn" in one_line_error(capsys.readouterr().err, asp.NAME)
+  assert not out.exists()
+  with pytest.raises(ModuleNotFoundError, match="scikit-learn"):
+    asp.tsne(np.zeros((8, 2)))
 
 
 def test_renderer_problem_names_what_is_missing():
