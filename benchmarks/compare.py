@@ -42,6 +42,7 @@ import numpy as np
 
 import envs
 from benchmarks.env_throughput import mjx_throughput
+from pcx import _io
 from pcx._io import device_info
 from pcx import policies
 from pcx.agents import resolve_agent
@@ -217,7 +218,7 @@ def main(argv=None):
     peer = run_peer(args, procs)
     results["peer"] = peer
     peer_by_processes = {r["processes"]: r for r in peer["runs"]}
-    out_path.write_text(json.dumps(results, indent=1))
+    _io.write_json(out_path, results)
 
   game = envs.make(args.env)
   target_policy, target_params, _ = resolve_agent(args.agent, game)
@@ -273,9 +274,9 @@ def main(argv=None):
     if "breakdown" in run:
       bd = run["breakdown"]
       print("        iteration shares: " + ", ".join(f"{n[6:]} {bd[n]:.0%}" for n in bd if n.startswith("share_")), flush=True)
-    out_path.write_text(json.dumps(results, indent=1))  # after every K: a run cut short keeps what it measured
+    _io.write_json(out_path, results)  # after every K: a run cut short keeps what it measured
   results["total_s"] = time.perf_counter() - t_start
-  out_path.write_text(json.dumps(results, indent=1))
+  _io.write_json(out_path, results)
   print(f"wrote {args.out} ({results['total_s']:.0f}s in all{'; skipped: ' if results['skipped'] else ''}"
         f"{', '.join(results['skipped'])})")
 

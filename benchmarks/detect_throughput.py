@@ -12,7 +12,6 @@ of the target screened at once (`pcx.detect.run.screen`'s program: agents x seed
 from __future__ import annotations
 
 import argparse
-import json
 import pathlib
 import time
 
@@ -21,6 +20,7 @@ import numpy as np
 
 import envs
 from benchmarks.env_throughput import mjx_throughput
+from pcx import _io
 from pcx._io import device_info
 from pcx.agents import resolve_agent
 from pcx.detect import anomaly, core
@@ -83,7 +83,7 @@ def main(argv=None):
             f"{runs * steps / per_iter / 1e3:8.1f}k env steps/s (compile {compile_s:.0f}s)", flush=True)
       out = pathlib.Path(args.out)
       out.parent.mkdir(parents=True, exist_ok=True)
-      out.write_text(json.dumps(results, indent=1))  # after every K: a run cut short keeps what it measured
+      _io.write_json(out, results)  # after every K: a run cut short keeps what it measured
   print(f"wrote {args.out}")
 
 

@@ -12,7 +12,6 @@ game's step is recorded too. Results: `benchmarks/results/env_throughput.json` (
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import pathlib
 import time
@@ -83,7 +82,7 @@ def c_throughput(game, batch: int, steps: int, threads: int) -> dict:
 def _write(path: str, results: dict) -> None:
   out = pathlib.Path(path)
   out.parent.mkdir(parents=True, exist_ok=True)
-  out.write_text(json.dumps(results, indent=1))
+  _io.write_json(out, results)
 
 
 def main(argv=None):

@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import argparse
 import copy
-import json
 import os
 import pathlib
 import sys
@@ -39,6 +38,7 @@ import mujoco
 
 import envs
 from benchmarks.env_throughput import time_random_rollout
+from pcx import _io
 from pcx._io import device_info
 from envs.base import FRAME_SKIP
 
@@ -180,7 +180,7 @@ def main(argv=None):
       print(f"{name:26s} {label:14s} batch {r['batch']:6d}: {r['env_step_us']:9.1f} us/env step "
             f"{r['physics_steps_per_s'] / 1e6:7.3f}M phys/s  x{r.get('time_vs_full', 1.0):.2f} of full  "
             f"compile {r['compile_s']:.0f}s nonfinite {r['nonfinite_share']:.3f}", flush=True)
-      out.write_text(json.dumps(results, indent=1))
+      _io.write_json(out, results)
   print(f"wrote {out}")
 
 

@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import pathlib
 import sys
 import time
@@ -38,6 +37,7 @@ import numpy as np
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 from benchmarks.env_throughput import mjx_throughput
+from pcx import _io
 from pcx._io import device_info
 from envs.wrappers import Wrapper
 from pcx.games import make_game
@@ -176,9 +176,9 @@ def main(argv=None) -> int:
       print(f"{game.name:26s} S={seeds:3d} ({r['total_envs']:6d} envs): {r['train_env_steps_per_s']:10.1f} "
             f"train env steps/s{ratio} (compile {r['compile_s']:.0f}s, {r['seconds_per_update']:.3f} "
             "s/update)", flush=True)
-      out.write_text(json.dumps(results, indent=1))  # after every point: a run cut short keeps its points
+      _io.write_json(out, results)  # after every point: a run cut short keeps its points
   results["wall_time_s"] = time.monotonic() - start
-  out.write_text(json.dumps(results, indent=1))
+  _io.write_json(out, results)
   print(f"wrote {out}")
   return 0
 

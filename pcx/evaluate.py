@@ -23,8 +23,6 @@ from __future__ import annotations
 import argparse
 import functools
 import importlib.util
-import math
-import os
 import pathlib
 import sys
 from typing import Any
@@ -33,7 +31,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from pcx import _cli
+from pcx import _cli, _io
 from pcx._io import device_name  # noqa: F401 (imported from here by the scripts)
 from pcx.agents import UNIFORM, UniformPolicy, builtin_policy, resolve  # noqa: F401 (the one resolver)
 
@@ -360,10 +358,7 @@ def main(argv=None) -> int:
         f"win {result['win_rate']:.1%}  tie {result['tie_rate']:.1%}  loss {result['loss_rate']:.1%}  "
         f"reward {result['mean_reward']:.1f}  length {result['mean_length']:.1f}  fell {fall}")
   if json_path is not None:
-    clean = {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in result.items()}
-    tmp = json_path.with_name(f".{json_path.name[:200]}.{os.getpid()}.tmp")
-    tmp.write_text(_cli.dumps(clean, indent=2, sort_keys=True) + "\n")
-    os.replace(tmp, json_path)
+    _io.write_json(json_path, result, indent=2, sort_keys=True)  # strict: NaN as null
     print(f"wrote {json_path}")
   return 0
 

@@ -437,7 +437,5 @@ def plot_evaluation(results: dict[str, dict[str, Any]], path: str | os.PathLike,
   if title:
     ax.set_title(title, fontsize=9)
   fig.tight_layout()
-  tmp = pathlib.Path(path).with_name(f".{pathlib.Path(path).name}.tmp.png")
-  fig.savefig(tmp, dpi=120)
+  _io.save_figure(fig, path)
   plt.close(fig)
-  os.replace(tmp, path)
