@@ -1,0 +1,65 @@
+"""experiments/recipe_ants.py: the scaled, annealed shaping, its clock after a resume, the curve's goal rate,
+and the recipe's PPO (seat 0 against a still opponent) learning the toy race."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from experiments import recipe_ants as recipe
+from pcx.evaluate import UNIFORM, evaluate
+from pcx.ppo.train import PPOConfig
+from tests.ppo.toy_game import PointRace
+
+
+def test_scaled_shaping_scales_and_anneals_the_dense_term():
+  game = PointRace()
+  shaped = recipe.ScaledShaping(game, scale=0.5, anneal_steps=4, dense_key="reward/progress")
+  state = shaped.reset(jax.random.PRNGKey(0))
+  step = jax.jit(shaped.step)
+  actions = jnp.ones((2, game.act_dim))
+  for k in range(6):
+    state = step(state, actions)
+    coef = max(0.0, 1.0 - k / 4)
+    expected = 0.5 * (state.metrics["reward/goal"] + coef * state.metrics["reward/progress"])
+    np.testing.assert_allclose(state.reward, expected, rtol=1e-6, atol=1e-7)
+  np.testing.assert_array_equal(state.metrics["recipe/steps"], [6, 6])
+  with pytest.raises(ValueError, match="no metric"):
+    recipe.ScaledShaping(game, 1.0, 0, dense_key="reward/move")
+
+
+def test_restart_clock_sets_the_env_age_from_the_updates_done():
+  config = recipe.RecipeConfig(ppo=PPOConfig(num_envs=2, rollout_steps=4, num_minibatches=2, num_epochs=1,
+                                             num_updates=3), policy={"kind": "mlp", "hidden": [8]},
+                               anneal_env_steps=10)
+  trainer, _ = recipe.make_trainer(config, PointRace(), dense_key="reward/progress")
+  ts = trainer.init(jax.random.PRNGKey(1)).replace(update_step=jnp.int32(3))
+  ts = recipe.restart_clock(ts, 4)
+  np.testing.assert_array_equal(ts.env_state.metrics["recipe/steps"], np.full((2, 2), 12))
+
+
+def test_curve_goal_rate_is_wins_over_episodes():
+  config = recipe.RecipeConfig(ppo=PPOConfig(num_envs=4, rollout_steps=8, num_updates=3))
+  history = {"episodes": np.array([[0, 4, 2]]), "wins": np.array([[0, 1, 2]]),
+             "episode_return": np.array([[np.nan, 1.0, 2.0]])}
+  curve = recipe.curve_of(history, config, [1.0, 2.0, 3.0])
+  assert curve["env_steps"] == [32, 64, 96]
+  assert curve["goal_rate"] == [[None, 0.25, 1.0]]
+  assert curve["episode_return"] == [[None, 1.0, 2.0]]
+
+
+def test_the_recipe_learns_the_race_against_a_still_opponent():
+  game = PointRace()
+  ppo = PPOConfig(**{**recipe.RECIPE_PPO, "num_envs": 16, "rollout_steps": 32, "num_epochs": 4,
+                     "num_minibatches": 4, "num_updates": 40, "learning_rate": 3e-3})
+  config = recipe.RecipeConfig(ppo=ppo, policy={"kind": "mlp", "hidden": [32, 32], "init_log_std": -0.5},
+                               reward_scale=1.0)
+  trainer, policy = recipe.make_trainer(config, game, dense_key="reward/progress")
+  ts, metrics = jax.jit(trainer.train)(jax.random.PRNGKey(0))
+  still = recipe.opponent_params("still", game)
+  trained = evaluate(game, policy, ts.params, UNIFORM, still, 128, jax.random.PRNGKey(5), 0)["win_rate"]
+  untrained = evaluate(game, policy, trainer.init(jax.random.PRNGKey(0)).params, UNIFORM, still, 128,
+                       jax.random.PRNGKey(5), 0)["win_rate"]
+  assert trained >= 0.8, (trained, untrained)
+  assert untrained <= 0.4, (trained, untrained)
+  assert float(np.mean(metrics["approx_kl"])) > 1e-3
