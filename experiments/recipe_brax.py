@@ -25,8 +25,6 @@ import pathlib
 import sys
 import time
 
-import jax
-
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
 import envs
 from pcx.brax_env import SingleAgentEnv, wrap_for_training
