@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import functools
+import itertools
 import json
 import pathlib
 import sys
@@ -31,8 +32,56 @@ from pcx.brax_env import SingleAgentEnv, wrap_for_training
 from pcx.evaluate import UNIFORM, builtin_policy, device_name
 
 
+def rolling_goal_rate(curve: dict, seed: int = 0, last: int = 100) -> tuple[list[int], list[float]]:
+  """Our curve read as Brax's logger reads its own: the goal rate of the last `last` ended episodes, at each
+  update (episodes are counted per update, so the window is the updates that hold the last `last`)."""
+  eps, wins = curve["episodes"][seed], curve["wins"][seed]
+  steps, rates = [], []
+  for i in range(len(eps)):
+    e = w = 0.0
+    for j in range(i, -1, -1):
+      e, w = e + (eps[j] or 0), w + (wins[j] or 0)
+      if e >= last:
+        break
+    if e > 0:
+      steps.append(curve["env_steps"][i])
+      rates.append(w / e)
+  return steps, rates
+
+
+def plot_compare(ours_file: pathlib.Path, brax_file: pathlib.Path, png: pathlib.Path) -> None:
+  """Goal rate (last 100 training episodes) and env steps/s against env steps: ours beside Brax's."""
+  import matplotlib
+  matplotlib.use("Agg")
+  import matplotlib.pyplot as plt
+  ours = json.loads(ours_file.read_text())
+  brax = json.loads(brax_file.read_text())
+  fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+  steps, rates = rolling_goal_rate(ours["curve"])
+  axes[0].plot(steps, rates, label="pcx PPO (experiments/recipe_ants.py)")
+  pts = brax["points"]
+  axes[0].plot([p["env_steps"] for p in pts], [p["goal_rate_last100"] for p in pts], label="Brax PPO")
+  axes[0].set(xlabel="env steps (learner)", ylabel="goal rate, last 100 training episodes", ylim=(-0.02, 1.02))
+  axes[0].axhline(0.9, color="k", ls="--", lw=0.8)
+  axes[0].legend()
+  wall = ours["curve"]["wall_s"]
+  per = ours["curve"]["env_steps_per_update"]
+  sps = [per / (b - a) for a, b in itertools.pairwise(wall)]
+  axes[1].plot(ours["curve"]["env_steps"][1:], sps, label="pcx PPO", lw=0.8)
+  axes[1].plot([p["env_steps"] for p in pts[1:]], [p["env_steps_per_s_since_last"] for p in pts[1:]],
+               label="Brax PPO", lw=0.8)
+  axes[1].set(xlabel="env steps", ylabel="training env steps/s (wall clock)")
+  axes[1].legend()
+  fig.suptitle(f"run-to-goal-ants vs still, {ours['device']} (shared 2-core CPU, load varies)", fontsize=9)
+  fig.tight_layout()
+  fig.savefig(png, dpi=110)
+  plt.close(fig)
+
+
 def main(argv=None) -> int:
   p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+  p.add_argument("--plot", nargs=3, metavar=("OURS_JSON", "BRAX_JSON", "PNG"), default=None,
+                 help="only plot the comparison of a recipe_ants curve.json and a recipe_brax JSON")
   p.add_argument("--timesteps", type=int, default=200_000)
   p.add_argument("--num-envs", type=int, default=32)
   p.add_argument("--unroll", type=int, default=64)
@@ -42,6 +91,9 @@ def main(argv=None) -> int:
   p.add_argument("--seed", type=int, default=0)
   p.add_argument("--out", default="runs/recipe/brax_cpu.json")
   args = p.parse_args(argv)
+  if args.plot:
+    plot_compare(*(pathlib.Path(a) for a in args.plot))
+    return 0
   from pcx import _runtime
   _runtime.setup()
   from brax.training.agents.ppo import networks as ppo_networks
