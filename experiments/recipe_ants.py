@@ -277,6 +277,7 @@ def main(argv=None) -> int:
   meta = {"config": config.to_json(), "seeds": seeds}
   history: dict[str, np.ndarray] = {}
   seconds: list[float] = []
+  evaluations: list[dict[str, Any]] = []
   if args.resume and (state_dir / checkpoint.TRAIN_STATE_MANIFEST).is_file():
     if checkpoint.read_train_state_metadata(state_dir).get("config") != meta["config"]:
       log(f"recipe_ants: error: {state_dir} was saved with another config")
@@ -287,6 +288,7 @@ def main(argv=None) -> int:
     done = int(np.asarray(train_state.update_step).reshape(-1)[0])
     history = {k: np.asarray(saved["history"][k], float)[:, :done] for k in saved["history"]}
     seconds = saved["curve"]["wall_s"][:done]
+    evaluations = list(saved.get("evaluations", []))
     log(f"[recipe] resumed at update {done}")
   elif (state_dir / checkpoint.TRAIN_STATE_MANIFEST).is_file():
     log(f"recipe_ants: error: {state_dir} exists (pass --resume, or another --run-dir)")
@@ -310,7 +312,8 @@ def main(argv=None) -> int:
     save_state(ts, metrics, done)
     curve = curve_of(history, config, seconds)
     _write_json(curve_file, {"config": config.to_json(), "seeds": seeds, "device": device_name(),
-                             "curve": curve, "history": {k: v.tolist() for k, v in history.items()}})
+                             "curve": curve, "evaluations": evaluations,
+                             "history": {k: v.tolist() for k, v in history.items()}})
 
   log(f"[recipe] {title}; {config.ppo.env_steps_per_update} env steps per update and seed; "
       f"config {json.dumps(config.to_json())}")
@@ -331,7 +334,8 @@ def main(argv=None) -> int:
       log(f"[eval] seed {seeds[0]} at update {done} vs {name}: win {rates['win_rate']:.1%} over "
           f"{args.eval_games} games ({time.monotonic() - t0:.0f} s)")
     if saved is not None:
-      saved.setdefault("evaluations", []).append(evaluation)
+      evaluations.append(evaluation)
+      saved["evaluations"] = evaluations
       _write_json(curve_file, saved)
   if args.save_agent:
     params = jax.tree.map(lambda x: x[0], train_state.params)
