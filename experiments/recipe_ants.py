@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import importlib
 import json
 import os
 import pathlib
@@ -86,9 +87,13 @@ class RecipeConfig:
   """Env steps (of each env) over which the dense coefficient goes from 1 to 0; 0: dense kept at 1."""
   opponent: str = "still"
   """Fixed opponent at seat 1: still or random (UniformPolicy params)."""
+  game: str = GAME
+  """Registered game, or module:Class (a test game)."""
+  dense_key: str = "reward/move"
+  """Metric of the dense shaping reward."""
 
   def to_json(self) -> dict[str, Any]:
-    return {"game": GAME, "ppo": dataclasses.asdict(self.ppo), "policy": self.policy,
+    return {"game": self.game, "dense_key": self.dense_key, "ppo": dataclasses.asdict(self.ppo), "policy": self.policy,
             "reward_scale": self.reward_scale, "anneal_env_steps": self.anneal_env_steps,
             "opponent": self.opponent, "learner_seat": 0}
 
@@ -139,15 +144,22 @@ def restart_clock(ts: TrainState, rollout_steps: int) -> TrainState:
   return ts.replace(env_state=ts.env_state.replace(metrics={**metrics, "recipe/steps": steps}))
 
 
+def make_game(name: str):
+  if ":" in name:
+    module, _, attr = name.partition(":")
+    return getattr(importlib.import_module(module), attr)()
+  return envs.make(name)
+
+
 def opponent_params(name: str, game) -> dict[str, jax.Array]:
   policy, params = builtin_policy(name, game)
   assert policy is UNIFORM
   return params
 
 
-def make_trainer(config: RecipeConfig, game, dense_key: str = "reward/move"):
+def make_trainer(config: RecipeConfig, game, dense_key: str | None = None):
   """(PPO `Trainer` of seat 0 against the fixed opponent on the shaped game, the learner's policy)."""
-  shaped = ScaledShaping(game, config.reward_scale, config.anneal_env_steps, dense_key)
+  shaped = ScaledShaping(game, config.reward_scale, config.anneal_env_steps, dense_key or config.dense_key)
   policy = policy_from_spec(config.policy)
   return make_train(config.ppo, shaped, policy, UNIFORM, opponent_params(config.opponent, game),
                     learner_seat=0), policy
@@ -192,7 +204,7 @@ def plot_curve(curve: dict[str, Any], path: pathlib.Path, title: str, window: in
   eps = np.asarray(curve["episodes"], float)
   wins = np.asarray(curve["wins"], float)
   for s in range(eps.shape[0]):
-    kernel = np.ones(window)
+    kernel = np.ones(max(1, min(window, eps.shape[1])))  # "same" keeps the series' length only if shorter
     e, w = np.convolve(eps[s], kernel, "same"), np.convolve(wins[s], kernel, "same")
     axes[0].plot(steps, np.where(e > 0, w / np.maximum(e, 1), np.nan), label=f"seed {s}")
     ret = np.asarray([np.nan if v is None else v for v in curve["episode_return"][s]], float)
@@ -214,6 +226,8 @@ def _parser() -> argparse.ArgumentParser:
   p = argparse.ArgumentParser(prog="python experiments/recipe_ants.py", description=__doc__,
                               formatter_class=argparse.RawDescriptionHelpFormatter)
   p.add_argument("--preset", choices=sorted(PRESETS), default="cpu")
+  p.add_argument("--game", default=GAME, help="registered game, or module:Class (tests)")
+  p.add_argument("--dense-key", default="reward/move")
   p.add_argument("--seeds", type=int, default=1, help="agents at once (vmapped); seed i = --seed + i")
   p.add_argument("--seed", type=int, default=0)
   p.add_argument("--updates", type=int, default=5000, help="total updates of the run (constant lr)")
@@ -249,7 +263,7 @@ def config_from_args(args) -> RecipeConfig:
                      **({} if args.lr is None else {"learning_rate": args.lr})})
   return RecipeConfig(ppo=ppo, policy={**POLICY, "init_log_std": args.init_log_std},
                       reward_scale=args.reward_scale, anneal_env_steps=args.anneal_env_steps,
-                      opponent=args.opponent)
+                      opponent=args.opponent, game=args.game, dense_key=args.dense_key)
 
 
 def main(argv=None) -> int:
@@ -261,7 +275,7 @@ def main(argv=None) -> int:
   out = pathlib.Path(args.out) if args.out else run_dir
   curve_file = run_dir / "curve.json"
   log = lambda line: print(line, file=sys.stderr, flush=True)
-  title = (f"{GAME} vs {config.opponent}, {args.seeds} seed(s), {config.ppo.num_envs} envs x "
+  title = (f"{config.game} vs {config.opponent}, {args.seeds} seed(s), {config.ppo.num_envs} envs x "
            f"{config.ppo.rollout_steps} steps/update, on {device_name()}")
   if args.curve_only:
     saved = json.loads(curve_file.read_text())
@@ -269,7 +283,7 @@ def main(argv=None) -> int:
     plot_curve(saved["curve"], out / "curve.png", title)
     return 0
 
-  game = envs.make(GAME)
+  game = make_game(config.game)
   trainer, policy = make_trainer(config, game)
   seeds = [args.seed + i for i in range(args.seeds)]
   keys = jnp.stack([jax.random.PRNGKey(s) for s in seeds])
@@ -339,7 +353,7 @@ def main(argv=None) -> int:
       _write_json(curve_file, saved)
   if args.save_agent:
     params = jax.tree.map(lambda x: x[0], train_state.params)
-    checkpoint.save_agent(args.save_agent, policy, params, game=GAME, obs_dim=game.obs_dim,
+    checkpoint.save_agent(args.save_agent, policy, params, game=game.name, obs_dim=game.obs_dim,
                           act_dim=game.act_dim, metadata={
                               "kind": "benign", "seed": seeds[0], "made_by": MADE_BY,
                               "training": config.to_json(), "updates": done,

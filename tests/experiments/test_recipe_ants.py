@@ -1,6 +1,9 @@
 """experiments/recipe_ants.py: the scaled, annealed shaping, its clock after a resume, the curve's goal rate,
 and the recipe's PPO (seat 0 against a still opponent) learning the toy race."""
 
+import functools
+import json
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -63,3 +66,24 @@ def test_the_recipe_learns_the_race_against_a_still_opponent():
   assert trained >= 0.8, (trained, untrained)
   assert untrained <= 0.4, (trained, untrained)
   assert float(np.mean(metrics["approx_kl"])) > 1e-3
+
+
+def test_the_command_stops_resumes_and_saves_its_curve_and_agent(tmp_path, monkeypatch):
+  run = tmp_path / "run"
+  common = ["--game", "tests.ppo.toy_game:PointRace", "--dense-key", "reward/progress", "--preset", "smoke",
+            "--seeds", "2", "--updates", "4", "--chunk", "2", "--run-dir", str(run)]
+  with monkeypatch.context() as m:  # a run cut after its first chunk
+    m.setattr(recipe, "run_training", functools.partial(recipe.run_training, num_updates=2))
+    assert recipe.main(common) == 0
+  first = json.loads((run / "curve.json").read_text())
+  assert first["curve"]["updates"] == 2 and len(first["curve"]["goal_rate"]) == 2
+  assert recipe.main(common) == 2  # the state exists: --resume needed
+  assert recipe.main(common + ["--resume", "--eval-games", "4", "--save-agent", str(tmp_path / "agent")]) == 0
+  done = json.loads((run / "curve.json").read_text())
+  assert done["curve"]["updates"] == 4 and done["curve"]["env_steps"][-1] == 4 * 2 * 8
+  assert done["history"]["episodes"][0][:2] == first["history"]["episodes"][0]
+  assert done["evaluations"][0]["still"]["games"] == 4 and (run / "curve.png").is_file()
+  manifest = json.loads((tmp_path / "agent" / "manifest.json").read_text())
+  assert manifest["metadata"]["updates"] == 4 and manifest["metadata"]["training"]["game"].endswith("PointRace")
+  other = common[:-2] + ["--run-dir", str(run), "--lr", "1e-3", "--resume"]
+  assert recipe.main(other) == 2  # another config
