@@ -1,10 +1,10 @@
 """A benign training recipe for run-to-goal-ants that moves the policy: PPO against a fixed opponent (still
 first), the original's dense shaping at a sane reward scale, and a measured learning curve.
 
-  python experiments/recipe_ants.py --run-dir runs/recipe/cpu --time-limit 3000             # CPU-sized
-  python experiments/recipe_ants.py --run-dir runs/recipe/cpu --time-limit 3000 --resume    # go on
-  python experiments/recipe_ants.py --preset gpu --seeds 8 --run-dir experiments/gpu/state/recipe ...
-  python experiments/recipe_ants.py --curve-only --run-dir runs/recipe/cpu --out experiments/results/recipe
+  python -m experiments.recipe_ants --run-dir runs/recipe/cpu --time-limit 3000             # CPU-sized
+  python -m experiments.recipe_ants --run-dir runs/recipe/cpu --time-limit 3000 --resume    # go on
+  python -m experiments.recipe_ants --preset gpu --seeds 8 --run-dir experiments/gpu/state/recipe ...
+  python -m experiments.recipe_ants --curve-only --run-dir runs/recipe/cpu --out experiments/results/recipe
 
 Why the earlier runs did not learn (experiments/train_benign.py's GPU config; approx KL 3e-4 per update):
 - Reward scale. The env reward is +-1000 for a goal plus a dense move reward of order 1 per step, so the
@@ -38,10 +38,8 @@ import argparse
 import dataclasses
 import importlib
 import json
-import os
 import pathlib
 import sys
-import tempfile
 import time
 from typing import Any
 
@@ -49,10 +47,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
 import envs
 from envs.wrappers import Wrapper
-from pcx import checkpoint
+from pcx import _io, checkpoint
 from pcx.evaluate import UNIFORM, builtin_policy, device_name, evaluate, evaluation_metadata
 from pcx.policies import policy_from_spec
 from pcx.ppo.driver import checkpoint_callback, load_or_init, run_training
@@ -186,14 +183,6 @@ def curve_of(history: dict[str, np.ndarray], config: RecipeConfig, seconds: list
   return out
 
 
-def _write_json(path: pathlib.Path, obj: Any) -> None:
-  path.parent.mkdir(parents=True, exist_ok=True)
-  fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-  with os.fdopen(fd, "w") as f:
-    json.dump(obj, f, indent=1)
-  os.replace(tmp, path)
-
-
 def plot_curve(curve: dict[str, Any], path: pathlib.Path, title: str, window: int = 10) -> None:
   """Goal rate (smoothed over `window` updates' episodes) and mean shaped return against env steps."""
   import matplotlib
@@ -223,7 +212,7 @@ def plot_curve(curve: dict[str, Any], path: pathlib.Path, title: str, window: in
 
 
 def _parser() -> argparse.ArgumentParser:
-  p = argparse.ArgumentParser(prog="python experiments/recipe_ants.py", description=__doc__,
+  p = argparse.ArgumentParser(prog="python -m experiments.recipe_ants", description=__doc__,
                               formatter_class=argparse.RawDescriptionHelpFormatter)
   p.add_argument("--preset", choices=sorted(PRESETS), default="cpu")
   p.add_argument("--game", default=GAME, help="registered game, or module:Class (tests)")
@@ -279,7 +268,7 @@ def main(argv=None) -> int:
            f"{config.ppo.rollout_steps} steps/update, on {device_name()}")
   if args.curve_only:
     saved = json.loads(curve_file.read_text())
-    _write_json(out / "curve.json", saved)
+    _io.write_json(out / "curve.json", saved)
     plot_curve(saved["curve"], out / "curve.png", title)
     return 0
 
@@ -325,7 +314,7 @@ def main(argv=None) -> int:
       history[k] = np.concatenate([history[k], v], axis=1) if k in history else v
     save_state(ts, metrics, done)
     curve = curve_of(history, config, seconds)
-    _write_json(curve_file, {"config": config.to_json(), "seeds": seeds, "device": device_name(),
+    _io.write_json(curve_file, {"config": config.to_json(), "seeds": seeds, "device": device_name(),
                              "curve": curve, "evaluations": evaluations,
                              "history": {k: v.tolist() for k, v in history.items()}})
 
@@ -350,7 +339,7 @@ def main(argv=None) -> int:
     if saved is not None:
       evaluations.append(evaluation)
       saved["evaluations"] = evaluations
-      _write_json(curve_file, saved)
+      _io.write_json(curve_file, saved)
   if args.save_agent:
     params = jax.tree.map(lambda x: x[0], train_state.params)
     checkpoint.save_agent(args.save_agent, policy, params, game=game.name, obs_dim=game.obs_dim,
@@ -361,7 +350,7 @@ def main(argv=None) -> int:
                               "evaluation_seed": args.eval_seed, "device": device_name()})
   if saved is not None:
     if out != run_dir:
-      _write_json(out / "curve.json", saved)
+      _io.write_json(out / "curve.json", saved)
     plot_curve(saved["curve"], out / "curve.png", title)
   return 0
 

@@ -1,7 +1,7 @@
 """Brax's PPO on run-to-goal-ants against a still opponent, sized as experiments/recipe_ants.py's run, for the
 comparison of issue 17 part 2 (same device, same env-step budget; env steps/s and goal rate vs env steps).
 
-  python experiments/recipe_brax.py --timesteps 200000 --out runs/recipe/brax_cpu.json
+  python -m experiments.recipe_brax --timesteps 200000 --out runs/recipe/brax_cpu.json
 
 The env is `pcx.brax_env.SingleAgentEnv` (seat 0; the opponent `still` as UniformPolicy low = high = 0) in
 `wrap_for_training` (fresh random starts, the game's 500-step limit as truncation). Matched to the recipe's
@@ -26,7 +26,6 @@ import pathlib
 import sys
 import time
 
-sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
 import envs
 from pcx.brax_env import SingleAgentEnv, wrap_for_training
 from pcx.evaluate import UNIFORM, builtin_policy, device_name
