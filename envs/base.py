@@ -28,6 +28,8 @@ NO_WINNER = -1
 """`State.winner` when nobody has won (yet), and for ties."""
 GOAL_REWARD = 1000.0
 FRAME_SKIP = 5
+"""The original's physics steps per env step; a game whose `SceneSpec.frame_skip` differs (run-to-goal ants:
+10 substeps of half the original's timestep, the same env step) has its own in `Game.frame_skip`."""
 
 
 @struct.dataclass
@@ -106,7 +108,9 @@ class Game:
     self.agents = (_agent_index(self.mj_model, 0), _agent_index(self.mj_model, 1))
     self.ctrl_low = jnp.asarray(self.mj_model.actuator_ctrlrange[self.agents[0].ctrl, 0], jnp.float32)
     self.ctrl_high = jnp.asarray(self.mj_model.actuator_ctrlrange[self.agents[0].ctrl, 1], jnp.float32)
-    self.dt = float(self.mj_model.opt.timestep) * FRAME_SKIP
+    self.frame_skip = int(scene_spec.frame_skip)
+    """Physics steps per env step."""
+    self.dt = float(self.mj_model.opt.timestep) * self.frame_skip
     # Which agent owns each geom (-1: the world), to find contacts across the two agents.
     # The extra last entry maps geom index -1 (an empty contact slot) to the world.
     owners = [self._geom_owner(g) for g in range(self.mj_model.ngeom)] + [-1]
@@ -231,9 +235,9 @@ class Game:
     )
 
   def physics(self, data: mjx.Data, ctrl: jax.Array) -> mjx.Data:
-    """FRAME_SKIP physics steps with `ctrl` held, then the contact forces the observations read."""
+    """`frame_skip` physics steps with `ctrl` held, then the contact forces the observations read."""
     data = data.replace(ctrl=ctrl)
-    data = jax.lax.fori_loop(0, FRAME_SKIP, lambda _, d: mjx.step(self.model, d), data)
+    data = jax.lax.fori_loop(0, self.frame_skip, lambda _, d: mjx.step(self.model, d), data)
     return mjx.rne_postconstraint(self.model, data)
 
   def step(self, state: State, actions: jax.Array) -> State:

@@ -242,20 +242,24 @@ def agents_touched(model: mujoco.MjModel, data: mujoco.MjData) -> bool:
   return False
 
 
+def _has_geom(model: mujoco.MjModel, name: str) -> bool:
+  return mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, name) >= 0
+
+
 # ---- the game ---------------------------------------------------------------------------------------------------
 class ReferenceGame:
   """One original game on MuJoCo C (one MjData; make one per concurrent game, they may share `model`)."""
 
   def __init__(self, game: str, source_dir: str | os.PathLike | None = None, *,
-               model: mujoco.MjModel | None = None):
+               model: mujoco.MjModel | None = None, frame_skip: int = FRAME_SKIP):
     self.name = game
     self.spec = SPECS[game]
     self.model = original_model(game, source_dir) if model is None else model
     self.data = mujoco.MjData(self.model)
     self.slots = (agent_slots(self.model, 0), agent_slots(self.model, 1))
     self.qpos0 = self.model.qpos0.copy()
-    self.frame_skip = FRAME_SKIP
-    self.dt = float(self.model.opt.timestep) * FRAME_SKIP
+    self.frame_skip = int(frame_skip)
+    self.dt = float(self.model.opt.timestep) * self.frame_skip
     m = self.model
     lo, hi = m.actuator_ctrlrange[:, 0], m.actuator_ctrlrange[:, 1]
     self.act_dim = m.nu // 2
@@ -266,8 +270,13 @@ class ReferenceGame:
       self.arena_height = float(m.geom_size[self.arena][1]) * 2
     else:
       self.arena_height = 0.0
-    right = float(m.geom_pos[m.geom("rightgoal").id][0])
-    left = float(m.geom_pos[m.geom("leftgoal").id][0])
+    # The original scene's goal geoms; a pcx scene (envs/scene.py, run by `experiments/parity_knobs.py` with
+    # these rules) names them goal0 / goal1.
+    names = ("rightgoal", "leftgoal") if _has_geom(m, "rightgoal") else ("goal0", "goal1")
+    if _has_geom(m, names[0]):
+      right, left = (float(m.geom_pos[m.geom(n).id][0]) for n in names)
+    else:  # a scene without goal lines (a pcx sumo scene): the goals are never read
+      right, left = 4.0, -4.0
     self.goals = (right, left)  # agent 0 starts at x < 0: right goal; agent 1 the left one
     self.teams = ("blocker", "walker") if self.spec.rules == "blocking" else ("walker", "walker")
     self.radius = self.spec.max_radius

@@ -42,6 +42,8 @@ class SceneSpec:
   starts: tuple[tuple[tuple[float, float, float], float], tuple[tuple[float, float, float], float]]
   """(root position, yaw in degrees) of agent 0 and agent 1."""
   timestep: float
+  frame_skip: int = 5
+  """Physics steps per env step (`Game.frame_skip`); the env step lasts timestep x frame_skip."""
   integrator: str = "Euler"
   iterations: int = 4
   """Newton solver iterations (the original used PGS with 1000; MJX has Newton and CG only)."""
@@ -54,6 +56,10 @@ class SceneSpec:
   """Draw (without collision) the goal lines at x = +-4."""
   agent_agent_condim: int = 3
   """condim of contacts between the two agents (1, frictionless, for humanoids)."""
+  cross_geoms: tuple[str, ...] = ()
+  """Geoms beyond class ``contact`` that meet the other agent (not the ground): every geom of the contact class
+  and of this list of one agent is paired with every such geom of the other (you-shall-not-pass: the blocker
+  stops the walker with its arms, waist and head too)."""
 
 
 def _prefix_names(elem: ET.Element, prefix: str) -> None:
@@ -190,8 +196,9 @@ def build_xml(spec: SceneSpec) -> str:
     for g in contact_geoms:
       ET.SubElement(contact, "pair", geom1="ground", geom2=f"agent{i}/{g}", condim="3",
                     friction="1 1 0.005 0.0001 0.0001", margin=repr(margins[g]))
-  for g0 in contact_geoms:
-    for g1 in contact_geoms:
+  cross = contact_geoms + [g for g in spec.cross_geoms if g not in contact_geoms]
+  for g0 in cross:
+    for g1 in cross:
       ET.SubElement(contact, "pair", geom1=f"agent0/{g0}", geom2=f"agent1/{g1}",
                     condim=str(spec.agent_agent_condim), margin=repr(max(margins[g0], margins[g1])))
   ET.indent(scene)

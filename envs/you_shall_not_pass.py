@@ -36,6 +36,9 @@ from envs.scene import SceneSpec
 BLOCKER = 0
 WALKER = 1
 WALKER_GOAL_X = -4.0
+CROSS_GEOMS = ("head", "uwaist", "lwaist", "right_uarm1", "right_larm", "left_uarm1", "left_larm")
+"""Geoms that meet the other humanoid beyond the 8 contact geoms (envs/scene.py `SceneSpec.cross_geoms`):
+without them the blocker's arms, waist and head pass through the walker (see the module docstring)."""
 
 
 class YouShallNotPass(Game):
@@ -58,6 +61,7 @@ class YouShallNotPass(Game):
         integrator=HUMANS_INTEGRATOR,
         goal_lines=True,
         agent_agent_condim=1,
+        cross_geoms=CROSS_GEOMS,
     ))
 
   def _observe(self, data, info, step):

@@ -26,18 +26,20 @@ from pcx import evaluate as ev
 
 def play_reference(ref_game: str, policy_a, params_a, policy_b, params_b, *, games: int, seed: int, seat: int,
                    steps: int, fall_height: float | None, source_dir=None, deterministic: bool = False,
-                   model=None) -> dict[str, np.ndarray]:
+                   model=None, frame_skip: int = reference.FRAME_SKIP) -> dict[str, np.ndarray]:
   """`games` games of A (seat `seat`) against B in the reference; per-game arrays as `pcx.evaluate.play_games`.
 
   Game i draws its start from numpy's `default_rng([seed, i])`; the actions' keys come from `PRNGKey(seed)`.
   A game runs until the original's rules end it or `steps` steps; its outcome is frozen at its end.
+  `model` (default: `reference.original_model`) and `frame_skip` (physics steps per env step) are the physics
+  the games run on (`experiments/parity_knobs.py` plays variants of them).
   """
   if model is None:
     model = reference.original_model(ref_game, source_dir)
-  envs = [reference.ReferenceGame(ref_game, model=model) for _ in range(games)]
+  envs = [reference.ReferenceGame(ref_game, model=model, frame_skip=frame_skip) for _ in range(games)]
   # One model is shared; sumo sets the arena radius on the model at reset, so each env keeps its own copy.
   if reference.SPECS[ref_game].rules == "sumo":
-    envs = [reference.ReferenceGame(ref_game, model=_copy_model(model)) for _ in range(games)]
+    envs = [reference.ReferenceGame(ref_game, model=_copy_model(model), frame_skip=frame_skip) for _ in range(games)]
   obs = np.stack([e.reset(np.random.default_rng([seed, i])) for i, e in enumerate(envs)])  # [G, 2, D]
 
   def batched(policy):
