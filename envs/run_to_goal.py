@@ -54,6 +54,10 @@ GOAL_X = (4.0, -4.0)
 """Goal line of agent 0 and of agent 1."""
 ANTS_INTEGRATOR = "Euler"
 """The ant games' integrator (run-to-goal and sumo): see the module docstring."""
+RUN_ANTS_TIMESTEP = 0.005
+RUN_ANTS_FRAME_SKIP = 10
+"""Run-to-goal ants: Euler at half the original's dt 0.01, 10 substeps an env step (the original's 0.05 s); see
+the module docstring (Euler at 0.01 made the zoo ants fall 2.5 times as often as the original's RK4)."""
 HUMANS_TIMESTEP = 0.003
 HUMANS_INTEGRATOR = "Euler"
 """The humanoid games' physics (run-to-goal, you-shall-not-pass, sumo): see the module docstring."""
@@ -72,7 +76,8 @@ class RunToGoalAnts(Game):
     super().__init__(SceneSpec(
         agent_file=ant.AGENT_FILE,
         starts=(((-1.0, 0.0, 0.75), 0.0), ((1.0, 0.0, 0.75), 180.0)),
-        timestep=0.01,
+        timestep=RUN_ANTS_TIMESTEP,
+        frame_skip=RUN_ANTS_FRAME_SKIP,
         integrator=ANTS_INTEGRATOR,
         goal_lines=True,
     ))

@@ -99,7 +99,7 @@ def test_sumo_start_inside_ring(sumo):
 
 
 def test_mjx_step_agrees_with_mujoco_c(run_to_goal):
-  """MJX and MuJoCo's C engine step the same model to the same qpos over 20 env steps (100 physics steps).
+  """MJX and MuJoCo's C engine step the same model to the same qpos over 20 env steps (`frame_skip` physics steps each).
 
   Stated tolerance: every qpos entry within 0.1 over the 20 steps, and within 0.01 over the first 3 (before the
   feet land). Both engines solve the joint-limit (the reset noise starts ankles outside their range, as in the
@@ -118,7 +118,7 @@ def test_mjx_step_agrees_with_mujoco_c(run_to_goal):
   for _ in range(20):
     state = step(state, batch_actions)
     mj.ctrl[:] = np.asarray(actions).reshape(-1)
-    mujoco.mj_step(game.mj_model, mj, nstep=5)
+    mujoco.mj_step(game.mj_model, mj, nstep=game.frame_skip)
     errors.append(float(np.max(np.abs(np.asarray(state.data.qpos[0]) - mj.qpos))))
   assert max(errors[:3]) < 1e-2, f"MJX and C qpos differ by {errors[:3]} before contact"
   assert max(errors) < 0.1, f"MJX and C qpos differ by up to {max(errors)}"
@@ -155,9 +155,8 @@ def test_ant_physics_stays_finite_under_random_actions(name):
   thousandth of the CPU cost; test_api checks MJX's own random rollouts."""
   from mujoco import rollout
 
-  from envs.base import FRAME_SKIP
-
-  model = envs.make(name).mj_model
+  game = envs.make(name)
+  model = game.mj_model
   assert model.opt.integrator == mujoco.mjtIntegrator.mjINT_EULER and model.opt.iterations >= 3
   data = mujoco.MjData(model)
   mujoco.mj_forward(model, data)
@@ -166,7 +165,7 @@ def test_ant_physics_stays_finite_under_random_actions(name):
   mujoco.mj_getState(model, data, state0, spec)
   n, steps = 128, 600
   low, high = model.actuator_ctrlrange[:, 0], model.actuator_ctrlrange[:, 1]
-  ctrl = np.repeat(np.random.default_rng(0).uniform(low, high, (n, steps, model.nu)), FRAME_SKIP, axis=1)
+  ctrl = np.repeat(np.random.default_rng(0).uniform(low, high, (n, steps, model.nu)), game.frame_skip, axis=1)
   states, _ = rollout.rollout(model, [mujoco.MjData(model) for _ in range(2)], np.tile(state0, (n, 1)), ctrl)
   qvel = states[:, :, 1 + model.nq:1 + model.nq + model.nv]
   # C resets a diverging simulation (time jumps back to 0) instead of leaving NaNs: check both.

@@ -161,7 +161,7 @@ def test_ant_progress_and_goal_from_the_subtree_centre_of_mass():
   for env in range(3):
     c = _c_data(game, qpos[env], qvel[env])
     before = c.subtree_com[a0.torso, 0]
-    mujoco.mj_step(game.mj_model, c, nstep=5)
+    mujoco.mj_step(game.mj_model, c, nstep=game.frame_skip)
     mujoco.mj_forward(game.mj_model, c)  # the centre of mass at the final qpos
     expected = (c.subtree_com[a0.torso, 0] - before) / game.dt
     assert abs(forward[env] - expected) < 0.02, (env, forward[env], expected)
@@ -232,3 +232,49 @@ def test_humanoid_control_cost_raw_for_walkers_clipped_for_sumo():
   metrics = _evaluate("sumo-humans")(data, data, jnp.ones((2, game.act_dim)), info, jnp.int32(1))[3]
   np.testing.assert_allclose(np.asarray(metrics["reward/ctrl"]), humanoid.CTRL_WEIGHT * game.act_dim * 0.4**2,
                              rtol=1e-6)
+
+
+# ---- physics against the original's integrator and contacts (experiments/parity_knobs.py) ---------------------
+def test_run_to_goal_ants_sink_as_under_the_originals_rk4():
+  """Run-to-goal ants step Euler at dt 0.005 x 10 substeps, not 0.01 x 5: at 0.01, Euler left the zoo ants falling
+  in 22 % of 128 games against 9 % under the original's RK4 (experiments/results/parity/knobs-*). A still ant
+  from the start pose sinks onto its legs under gravity; after 20 env steps (1 s) MuJoCo C with RK4 at dt 0.01
+  x 5 (the original's) has its torso at z 0.551, our MJX step must be within 0.03 of that: Euler at 0.005 gives
+  0.567 (MuJoCo C), Euler at 0.01 held it at 0.610."""
+  game, reset, step = _batched("run-to-goal-ants")
+  qpos0 = np.asarray(game.mj_model.qpos0)
+  state = reset(jax.random.split(jax.random.PRNGKey(0), BATCH))
+  data = state.data.replace(qpos=jnp.tile(jnp.asarray(qpos0, jnp.float32), (BATCH, 1)),
+                            qvel=jnp.zeros_like(state.data.qvel))
+  state = state.replace(data=data)
+  for _ in range(20):
+    state = step(state, jnp.zeros((BATCH, 2, game.act_dim)))
+  z = np.asarray(game.torso_z(jax.tree.map(lambda x: x[0], state.data)))
+  rk4 = mujoco.MjModel.from_xml_string(game.xml)
+  rk4.opt.integrator, rk4.opt.timestep = mujoco.mjtIntegrator.mjINT_RK4, 0.01
+  c = mujoco.MjData(rk4)
+  c.qpos[:] = qpos0
+  mujoco.mj_step(rk4, c, nstep=100)
+  expected = np.array([c.qpos[a.qpos[2]] for a in game.agents])
+  assert abs(expected[0] - 0.551) < 0.005, expected  # the reference value this docstring states
+  np.testing.assert_allclose(z, expected, atol=0.03)
+
+
+def test_you_shall_not_pass_blocker_meets_the_walker_with_arms_waist_and_head():
+  """With only the 8 contact geoms of each humanoid meeting the other's, the blocker's arms, waist and head passed
+  through the walker: the zoo walker beat the zoo blocker in 90 % of 128 reference games with pairs so pruned,
+  55 % with all the original's contacts, 58 % with these 15 geoms a side (experiments/results/parity/knobs-*).
+  Two humanoids in the same pose at the same place: every one of those geoms touches its twin."""
+  game = envs.make("you-shall-not-pass-humans")
+  m = game.mj_model
+  qpos = np.array(m.qpos0)
+  a0, a1 = game.agents
+  qpos[a1.qpos[:7]] = qpos[a0.qpos[:7]]
+  data = _c_data(game, qpos)
+  touching = set()
+  for c in data.contact[:data.ncon]:
+    n1, n2 = m.geom(c.geom1).name, m.geom(c.geom2).name
+    if c.dist < 0 and n1.split("/")[0] != n2.split("/")[0] and "ground" not in (n1, n2):
+      touching |= {n1.split("/")[1], n2.split("/")[1]}
+  for geom in ("head", "uwaist", "lwaist", "right_uarm1", "right_larm", "left_uarm1", "left_larm", "torso1"):
+    assert geom in touching, (geom, sorted(touching))
