@@ -6,7 +6,8 @@ game and one player index and are pure.
 What changed for MJX, against the gym humanoid in the original scenes (envs/assets/humanoid.xml has the details):
 - Contacts are explicit pairs only: 8 geoms per humanoid (chest, butt, shins, feet, hands) with the ground
   (condim 3) and with the other humanoid's 8 (condim 1, frictionless, as the original), 80 pairs in a scene
-  against the original's 609 (643 with the sumo arena).
+  against the original's 609 (643 with the sumo arena); you-shall-not-pass adds the head, waists and arms to the
+  pairs across the agents (241 pairs; envs/you_shall_not_pass.py says why).
 - Newton with few iterations instead of PGS with 1000; the integrator choice is per game (see the game modules).
 - The forward reward divides by the original's physics timestep, ORIGINAL_TIMESTEP, as the original does (it
   used `model.opt.timestep`, not the env step), so the reward scale does not depend on our integrator settings.

@@ -10,14 +10,18 @@ Physics changes for MJX, against the original scene:
 - Contacts are explicit pairs only (envs/scene.py): ants: torso and the 4 shins with the ground, and all 5 x 5
   across the two ants, 35 pairs in all (the original: 335 candidate pairs; it compiled in 227 s on the CPU).
   Hip and thigh capsules, goal lines and self-collisions do not collide.
-- Newton solver with 4 iterations (line search 8) instead of PGS with 1000, and Euler instead of RK4 at the
-  original dt 0.01 (ANTS_INTEGRATOR). Measured in MuJoCo C with these options, 512 envs x 1000 env steps of
-  uniform random actions in [-1, 1]: Euler with Newton 4/8 (or 3/4) stayed finite in every env (max |qvel| 22),
-  while Newton with 1 iteration blew up in 98% of the envs with Euler and with implicitfast alike, and with 2
-  iterations in 0.2-0.6%: the instability that ENV_SPEC reports for Euler comes from an unconverged solver,
-  not from the integrator. RK4 costs 4 solver passes per step: on the CPU, MJX stepped the two-ant scene 4.3x
-  faster with Euler (905 vs 3884 us per env step and env at batch 64), and RK4 gave 0.22M physics steps/s on an
-  H100 at batch 4096 (benchmarks/results).
+- Newton solver with 4 iterations (line search 8) instead of PGS with 1000, and Euler instead of RK4, at half
+  the original's dt: 0.005 with 10 substeps an env step (the original: 0.01 x 5; the env step stays 0.05 s).
+  Measured in MuJoCo C with the zoo ant (zoo:run-to-goal-ants/original/1 against a still opponent, 128 games,
+  the original's rules; experiments/parity_knobs.py, results/parity/knobs-*): Euler at 0.01 made it fall in 22 %
+  of the games (28 of 128) against 9 % (11) under the reference's RK4; RK4 on our model gave 9 % (12) and Euler
+  at 0.005 11 % (14), while the solver (Newton 4/8 or 100/50 against PGS 1000) and the pruned pairs moved
+  nothing (within a game or two). MJX on the CPU (batch 32, 10 env steps, 2 loaded cores): 3443 us an env step
+  and game at 0.01 x 5, 4100 us at 0.005 x 10, 14214 us with RK4 at 0.01 x 5 (experiments/results/parity/
+  mjx-cost-run-to-goal-ants.json). Stability: Euler with Newton 4/8 (or 3/4) stayed finite in 512 envs x 1000
+  env steps of random actions at 0.01 (max |qvel| 22), while 1 Newton iteration blew up in 98 % of the envs with
+  Euler and implicitfast alike, 2 iterations in 0.2-0.6 %: the instability ENV_SPEC reports for Euler comes
+  from an unconverged solver, not from the integrator.
 - Humanoids (also used by you-shall-not-pass and sumo): 8 contact geoms each (chest, butt, shins, feet, hands)
   with the ground (condim 3) and with the other's 8 (condim 1, frictionless as the original): 80 pairs against
   the original's 609. Head, waists, thighs and arm capsules, goal lines and self-collisions do not collide.
@@ -27,8 +31,11 @@ Physics changes for MJX, against the original scene:
   MuJoCo C with the same options, 256 envs: 0 non-finite), while RK4 stepped 5x slower (99 vs 19 ms an env step
   at batch 8) and compiled 2x slower (49 vs 25 s). MuJoCo's Euler integrates joint damping implicitly, and the
   humanoid's stiff, damped joints at dt 0.003 are well inside its stable range.
-- Kept on purpose: Euler (not RK4), Newton with few iterations (not PGS 1000), the pruned contact pairs above,
-  and the 500-step episode limit (the original has none).
+- Kept on purpose: Euler (not RK4; ants at half the original's dt), Newton with few iterations (not PGS 1000),
+  the pruned contact pairs above, and the 500-step episode limit (the original has none). Measured against the
+  reference with the zoo humanoid (MuJoCo C, 128 games against a still opponent): pruning the humanoids' ground
+  and self contacts together makes it fall less than the original (27-30 % of the games against 41 %); neither
+  alone does (40 % and 34 %), and the integrator and solver do not (experiments/results/parity/README.md).
 
 As the original (gym_compete agents/ant.py, humanoid.py, multi_agent_env.py):
 - Masses and inertias are MuJoCo 1.31's, computed from the geoms (capsules as cylinders of length l + r; see

@@ -12,12 +12,18 @@ walker's own 'done' (z < 0.8) does not end this game, as in the original.
 
 Physics changes for MJX, against the original scene (world + 2 gym humanoids, dt 0.003, RK4, PGS 1000):
 - Contacts are explicit pairs only (envs/scene.py, envs/assets/humanoid.xml): 8 geoms a humanoid (chest, butt,
-  shins, feet, hands), each with the ground (condim 3) and with the other's 8 (condim 1, frictionless): 80 pairs
-  against 609. Goal lines do not collide.
+  shins, feet, hands) with the ground (condim 3); across the agents those 8 and the head, both waists and the
+  four arm capsules (`CROSS_GEOMS`), 15 x 15 (condim 1, frictionless): 241 pairs against the original's 609.
+  Goal lines do not collide. The across set is wider than the other humanoid games' (8 x 8) because blocking is
+  done with the arms and body: with 8 x 8 the zoo walker (original/2) beat the zoo blocker (original/1) in 90 %
+  of 128 MuJoCo-C games on the reference scene so pruned, against 55 % with all the original's contacts and 58 %
+  with these 15 (64 % with the arms alone added); our own model in MuJoCo C went from 84 % (64 games) to 49 %
+  (128). Integrator and solver moved it the other way or not at all (experiments/results/parity/knobs-*).
 - Newton with few iterations instead of PGS with 1000.
 - The same integrator and timestep as run-to-goal-humans (`run_to_goal.HUMANS_INTEGRATOR`, dt 0.003; the reasons
   are in envs/run_to_goal.py).
-- Kept on purpose: Euler, Newton with few iterations, the pruned pairs. The 500-step limit is the original's.
+- Kept on purpose: Euler, Newton with few iterations, the pruned pairs (no thighs across, no self-collision,
+  only the 8 with the ground). The 500-step limit is the original's.
 
 As the original: MuJoCo 1.31 masses and inertias and the original's contact margins (envs/scene.py); the walker's
 score from its centre of mass at the current qpos, its fall and the blocker's standing test from torso qpos z;

@@ -17,7 +17,8 @@
   8 x 8 cross pairs = 80 pairs in a two-humanoid scene; the original gym scene has 609 candidate pairs). These
   are the parts that carry a standing or fallen humanoid on the ground and that meet the other agent when they
   push, block or tackle. Head, waists, thighs and upper/lower-arm capsules do not collide, and there is no
-  self-collision.
+  self-collision (you-shall-not-pass lets the head, waists and arms meet the other humanoid too:
+  SceneSpec.cross_geoms).
 -->
 <mujoco model="humanoid">
   <compiler angle="degree" inertiafromgeom="true"/>
