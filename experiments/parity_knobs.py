@@ -43,7 +43,7 @@ import time
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
 
-from pcx import _cli  # noqa: E402
+from pcx import _cli
 
 PROG = "python experiments/parity_knobs.py"
 DEFAULT_OUT = pathlib.Path(__file__).resolve().parent / "results" / "parity"
@@ -208,8 +208,8 @@ def variant_model(game_name: str, variant: str, source_dir=None):
 def mjx_step_cost(game_name: str, configs: list[str], *, batch: int, steps: int, seed: int = 0) -> list[dict]:
   """MJX cost of our game's env step under other physics settings, on this machine.
 
-  `configs`: 'integrator:timestep:frame_skip' (e.g. 'Euler:0.005:10', 'RK4:0.01:5'), set on a copy of the
-  game's SceneSpec. Times a jitted `lax.scan` of `steps` env steps of `batch` games under uniform random
+  `configs`: 'integrator:timestep:frame_skip[:nocross]' (e.g. 'Euler:0.005:10', 'RK4:0.01:5';
+  'nocross': no `SceneSpec.cross_geoms`), set on a copy of the game's SceneSpec. Times a jitted `lax.scan` of `steps` env steps of `batch` games under uniform random
   actions in the ctrl range (after one compile-and-run call; best of 3), and the compile-and-first-run seconds.
   """
   import dataclasses as dc
@@ -221,8 +221,10 @@ def mjx_step_cost(game_name: str, configs: list[str], *, batch: int, steps: int,
   base = envs.make(game_name)
   rows = []
   for config in configs:
-    integrator, timestep, frame_skip = config.split(":")
+    integrator, timestep, frame_skip, *extra = config.split(":")
     spec = dc.replace(base.scene_spec, integrator=integrator, timestep=float(timestep), frame_skip=int(frame_skip))
+    if extra == ["nocross"]:  # only the contact geoms meet across the agents (no SceneSpec.cross_geoms)
+      spec = dc.replace(spec, cross_geoms=())
     game = type(base).__new__(type(base))
     envs.base.Game.__init__(game, spec)
     reset, step = jax.vmap(game.reset), jax.vmap(game.step)
@@ -243,7 +245,7 @@ def mjx_step_cost(game_name: str, configs: list[str], *, batch: int, steps: int,
       t = time.time()
       jax.block_until_ready(fn(jax.random.PRNGKey(seed + 1 + k)))
       best = min(best, time.time() - t)
-    rows.append({"config": config, "batch": batch, "steps": steps, "compile_and_first_s": round(first, 1),
+    rows.append({"config": config, "npair": int(game.mj_model.npair), "batch": batch, "steps": steps, "compile_and_first_s": round(first, 1),
                  "us_per_env_step_and_game": round(1e6 * best / (batch * steps), 1)})
     print(rows[-1], file=sys.stderr, flush=True)
   return rows
