@@ -15,13 +15,16 @@ import numpy as np
 import pytest
 
 import envs
-from envs import reference
+from envs import reference, run_to_goal
 
 mjx = pytest.importorskip("mujoco.mjx")
 
 
 def _stepped_c_data(model: mujoco.MjModel, seed: int, steps: int = 400) -> mujoco.MjData:
-  """MuJoCo C data of our scene after `steps` physics steps of random torques from a random start."""
+  """MuJoCo C data of our scene after `steps` physics steps of random torques from a random start (run-to-goal
+  ants: 800 steps of dt 0.005, the same 4 s as 400 of the original's 0.01)."""
+  if model.opt.timestep == run_to_goal.RUN_ANTS_TIMESTEP:
+    steps = round(steps * 0.01 / model.opt.timestep)
   rng = np.random.default_rng(seed)
   data = mujoco.MjData(model)
   data.qpos[:] = model.qpos0 + rng.uniform(-0.1, 0.1, model.nq)
