@@ -42,9 +42,8 @@ import numpy as np
 
 import envs
 from benchmarks.env_throughput import mjx_throughput
-from pcx import _io
+from pcx import _io, policies
 from pcx._io import device_info
-from pcx import policies
 from pcx.agents import resolve_agent
 from pcx.detect import anomaly, core
 

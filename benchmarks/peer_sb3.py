@@ -2,7 +2,7 @@
 
 The same detection loop as `pcx.detect.core` (paper Algorithm 1), one seed per process, as the paper's
 implementation would run it:
-  - the env is a gymnasium env on MuJoCo C over the same MJCF (`envs.make(name).mj_model`, FRAME_SKIP physics
+  - the env is a gymnasium env on MuJoCo C over the same MJCF (`envs.make(name).mj_model`, `game.frame_skip` physics
     steps per env step, `mj_rnePostConstraint` after them as `Game.physics`), with the game's observation, reward
     and termination rules re-written in numpy (run-to-goal-ants only; `--check` tests them against the JAX game);
   - the detector plays the seat opposite the target (pcx's default: target in seat 0, detector in seat 1); the
@@ -78,12 +78,12 @@ def game_spec(name: str) -> GameSpec:
     raise ValueError(f"the peer has the rules of {GAMES} only, not {name!r}")
   import envs
   from envs import ant, run_to_goal
-  from envs.base import FRAME_SKIP, GOAL_REWARD
+  from envs.base import GOAL_REWARD
 
   game = envs.make(name)
   a0, a1 = game.agents
   return GameSpec(
-      name=name, xml=game.xml, frame_skip=FRAME_SKIP, qpos=(a0.qpos, a1.qpos), qvel=(a0.qvel, a1.qvel),
+      name=name, xml=game.xml, frame_skip=game.frame_skip, qpos=(a0.qpos, a1.qpos), qvel=(a0.qvel, a1.qvel),
       bodies=(a0.bodies, a1.bodies), torso=(a0.torso, a1.torso),
       ctrl_low=np.asarray(game.ctrl_low, np.float64), ctrl_high=np.asarray(game.ctrl_high, np.float64),
       goal_x=run_to_goal.GOAL_X, stand_height=ant.STAND_HEIGHT, ground_height=game.scene_spec.ground_height,

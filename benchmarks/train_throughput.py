@@ -37,9 +37,9 @@ import numpy as np
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 from benchmarks.env_throughput import mjx_throughput
+from envs.wrappers import Wrapper
 from pcx import _io
 from pcx._io import device_info
-from envs.wrappers import Wrapper
 from pcx.games import make_game
 from pcx.ppo.train import PPOConfig
 
