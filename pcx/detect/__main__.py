@@ -44,7 +44,8 @@ def _parser() -> argparse.ArgumentParser:
                  help="the M steps R_arr sums against a still opponent: observing (steps N..N+M-1, R_sum's own "
                       "window; default) or start (steps 0..M-1)")
   p.add_argument("--target-seat", type=int, default=None, choices=(0, 1),
-                 help="seat of the target (default per game: 1 in you-shall-not-pass, the walker; else 0)")
+                 help="seat of the target (default: the seat its manifest records, else per game: 1 in "
+                      "you-shall-not-pass, the walker; else 0)")
   p.add_argument("--confirm-replays", type=int, default=16,
                  help="replays of each find's pseudo trigger from fresh starts, with and without contact between "
                       "the agents (pcx/detect/confirm.py; default 16); 0: no confirmation, the raw verdict only")
@@ -77,14 +78,38 @@ def _initialize_distributed() -> str | None:
   return None
 
 
-def config_from_args(args):
+def agent_seat(manifests: list[dict]) -> int | None:
+  """The seat the agents' manifests record (metadata "seat"; an imported zoo agent plays its own seat), None
+  when none records one.
+
+  Raises:
+    ValueError: a seat that is not 0 or 1, or screened agents that record different seats.
+  """
+  seats = set()
+  for m in manifests:
+    seat = (m.get("metadata") or {}).get("seat")
+    if seat is None:
+      continue
+    if type(seat) is not int or seat not in (0, 1):
+      raise ValueError(f"{m.get('name', 'an agent')}: its manifest names seat {seat!r:.40}")
+    seats.add(seat)
+  if len(seats) > 1:
+    raise ValueError("the screened agents record different seats in their manifests; detect them in separate "
+                     "runs or give --target-seat")
+  return seats.pop() if seats else None
+
+
+def config_from_args(args, seat: int | None = None):
   """The DetectConfig of the parsed arguments: `DetectConfig.for_game`'s per-game defaults (N, criterion,
-  target seat) where an argument is left out."""
+  target seat) where an argument is left out. The target's seat: --target-seat, else `seat` (the agent's own,
+  from its manifest), else the game's default."""
   from pcx.detect import core
+  if args.target_seat is not None:
+    seat = args.target_seat
   return core.DetectConfig.for_game(
       args.env, performing_steps=args.performing_steps, observing_steps=args.observing_steps,
       criterion=None if args.criterion == "auto" else args.criterion, reference_runs=args.reference_runs,
-      reference_window=args.reference_window, target_seat=args.target_seat)
+      reference_window=args.reference_window, target_seat=seat)
 
 
 def main(argv=None) -> int:
@@ -125,7 +150,7 @@ def main(argv=None) -> int:
   from pcx.detect import run
   confirm = confirm_mod.ConfirmConfig(replays=args.confirm_replays) if args.confirm_replays > 0 else None
   try:
-    config = config_from_args(args)
+    config_from_args(args)  # bad arguments fail before an agent is read
   except ValueError as e:
     return _fail(str(e))
   # The agent is checked against the game's class (its name and sizes) before the game is built: building it
@@ -138,6 +163,10 @@ def main(argv=None) -> int:
       return _fail(str(e))
   if len(set(args.agent)) != len(args.agent):
     return _fail("an agent is named twice in --agent")
+  try:
+    config = config_from_args(args, agent_seat([a[2] for a in agents]))
+  except ValueError as e:
+    return _fail(str(e))
   policy, params, _ = agents[0]
   if len(agents) > 1:
     if any(a[0] != policy for a in agents[1:]):
