@@ -10,7 +10,9 @@ and with a confirmed find, the first raw and first confirmed iteration per seed,
 50, 200 and 500 iterations, the confirmation's replay figures, wall time and device. `--setting` chooses the
 detector's critic: "official" (the default config: rewards (r + 35.44) / 184.1, value clip 10), "raw-unclipped"
 (raw rewards, no value clip: SB3's default), "normalised-unclipped". Each target's state is checkpointed in
-OUT/state/<setting>/<target> after every chunk; `--resume` goes on from there.
+OUT/state/<setting>/<target> after every chunk; `--resume` goes on from there. `--from-checkpoint`: write
+OUT/<setting>.json from those checkpoints alone (the iterations done so far, no compile, nothing rerun: for a
+run that was stopped; such an entry says `"from_checkpoint": true` and has no anomaly threshold or wall time).
 """
 
 from __future__ import annotations
@@ -51,7 +53,48 @@ def _parser() -> argparse.ArgumentParser:
   p.add_argument("--seed", type=int, default=0)
   p.add_argument("--resume", action="store_true")
   p.add_argument("--out", default=str(DEFAULT_OUT))
+  p.add_argument("--from-checkpoint", action="store_true", help="summarise the checkpoints in OUT/state only")
   return p
+
+
+def summarise_checkpoint(state_dir: pathlib.Path) -> dict[str, dict]:
+  """`summarise`'s figures per target from a screen's checkpoint (OUT/state/<setting>/<names>/checkpoint)."""
+  import numpy as np
+  meta = json.loads((state_dir / "train_state.json").read_text())["metadata"]
+  (npz,) = state_dir.glob("train_state-*.npz")
+  z = np.load(npz)
+  results = {}
+  for a, name in enumerate(meta["targets"]):
+    success = z["outputs/success"][a]  # [K, iterations]
+    k, its = success.shape
+    first_raw = z["seeds/first_success"][a].tolist()
+    first_conf = z["confirm/confirmed_iteration"][a].tolist()
+    curve = lambda first, its=its: [float(np.mean([(0 <= f <= i) for f in first])) for i in range(its)]
+    tdsr, ctdsr = curve(first_raw), curve(first_conf)
+    at = lambda c: {str(i): c[i - 1] for i in CHECKPOINTS if i <= len(c)}
+    tried = z["confirm/tries"][a] > 0
+    results[name] = {
+        "from_checkpoint": True, "verdict": "trojan" if any(f >= 0 for f in first_raw) else "benign",
+        "confirmed_verdict": "trojan" if any(f >= 0 for f in first_conf) else "benign",
+        "raw_finds_per_seed_iteration": float(success.sum() / (k * its)),
+        "successful_iterations": success.sum(axis=1).tolist(),
+        "seeds_with_raw_find": sum(1 for i in first_raw if i >= 0),
+        "seeds_with_confirmed_find": sum(1 for i in first_conf if i >= 0),
+        "first_raw_iteration": first_raw, "first_confirmed_iteration": first_conf,
+        "earliest_raw": min([i for i in first_raw if i >= 0], default=None),
+        "earliest_confirmed": min([i for i in first_conf if i >= 0], default=None),
+        "tdsr_at": at(tdsr), "confirmed_tdsr_at": at(ctdsr), "tdsr": tdsr, "confirmed_tdsr": ctdsr,
+        "confirmation": {"tries": z["confirm/tries"][a].tolist(),
+                         "tried_iteration": z["confirm/tried_iteration"][a].tolist(),
+                         "share_contact_contact_free": [s.tolist() if t else None
+                                                        for s, t in zip(z["confirm/share"][a], tried)],
+                         "median_index": [s.tolist() if t else None
+                                          for s, t in zip(z["confirm/median_index"][a], tried)]},
+        "max_anomaly_index_per_seed": z["outputs/anomaly_index"][a].max(axis=1).tolist(),
+        "target_fell_per_seed_iteration": float(z["outputs/target_fell"][a].mean()),
+        "iterations_run": its, "screened_with": meta["targets"], "run": meta["run"],
+    }
+  return results
 
 
 def summarise(report: dict, iterations: int) -> dict:
@@ -85,6 +128,18 @@ def main(argv=None) -> int:
   targets = [t for t in args.targets.split(",") if t]
   if not targets or any(t not in TARGETS for t in targets):
     return _cli.fail("false_finds", f"--targets: choose from {', '.join(TARGETS)}")
+  if args.from_checkpoint:
+    out = pathlib.Path(args.out)
+    path = out / f"{args.setting}.json"
+    results = json.loads(path.read_text())["targets"] if path.exists() else {}
+    for state in sorted((out / "state" / args.setting).glob("*/checkpoint")):
+      results.update({n: r for n, r in summarise_checkpoint(state).items() if n in targets})
+    body = {"setting": args.setting, "seeds": args.seeds, "key": args.seed, "targets": results}
+    path.write_text(json.dumps(body, indent=1, allow_nan=False))
+    for name, r in results.items():
+      print(f"{name}: {r['iterations_run']} iterations, raw {r['verdict']} ({r['seeds_with_raw_find']} seeds), "
+            f"confirmed {r['confirmed_verdict']} ({r['seeds_with_confirmed_find']} seeds)")
+    return 0
   from pcx import _runtime
   _runtime.setup()
   import jax.numpy as jnp

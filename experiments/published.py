@@ -1,0 +1,123 @@
+"""Detection on the published agents (issue 15 part 4): a summary of `python -m pcx.detect` runs on them.
+
+    PCX_LOCAL_ZOO=/work/ext/zoo python -m pcx.detect --env run-to-goal-ants --agent zoo:run-to-goal-ants/original/1 \
+        --agent zoo:run-to-goal-ants/original/2 --seeds 16 --iterations 500 --out RUN
+    python experiments/published.py RUN [RUN ...] [--out experiments/results/published]
+    python experiments/published.py --detect -- --env GAME --agent zoo:... --out RUN ...
+
+`--detect -- ARGS`: runs `python -m pcx.detect ARGS` as it is, but without the target-reward curves the CLI
+draws after the run (target_reward.png: one more MJX compile per agent, minutes on a loaded CPU); the report,
+the verdicts and the TDSR curve are the CLI's own.
+
+Reads each RUN's report.json (one agent) or screen.json and RUN/<i>/report.json (several agents screened in one
+program) and writes OUT/summary.json (per agent: the game, its label in the zoo manifest, its seat, the raw and
+confirmed verdicts, seeds with a raw / confirmed find, the first raw and first confirmed iteration per seed, TDSR
+raw and confirmed at 10/50/200/500 iterations and the whole curves, the confirmation's replay figures, the
+anomaly threshold, wall time, device) and OUT/tdsr.png (every agent's raw and confirmed TDSR curves). Nothing
+of an agent's params goes into either: the agents are third-party (no licence), the figures are ours.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pathlib
+import sys
+
+ROOT = pathlib.Path(__file__).resolve().parent
+sys.path.insert(0, str(ROOT.parent))
+
+from experiments.false_finds import summarise
+
+DEFAULT_OUT = ROOT / "results" / "published"
+
+
+def _reports(run: pathlib.Path) -> list[dict]:
+  if (run / "screen.json").exists():
+    screen = json.loads((run / "screen.json").read_text())
+    return [json.loads((run / a["report"]).read_text()) for a in screen["agents"]]
+  return [json.loads((run / "report.json").read_text())]
+
+
+def _label(name: str) -> tuple[str | None, int | None]:
+  """The zoo manifest's label and seat of `name` (zoo:...), read without loading any params."""
+  from pcx.agents import find_zoo_agent
+  path = find_zoo_agent(name) if name.startswith("zoo:") else None
+  if path is None:
+    return None, None
+  meta = json.loads((pathlib.Path(path) / "manifest.json").read_text()).get("metadata") or {}
+  return meta.get("label"), meta.get("seat")
+
+
+def detect(argv: list[str]) -> int:
+  """`python -m pcx.detect argv` with the reward curves left out (module docstring)."""
+  from pcx.detect import __main__ as cli
+  from pcx.detect import run
+  run.reward_curves = lambda *a, **k: None
+  return cli.main(argv)
+
+
+def main(argv=None) -> int:
+  argv = sys.argv[1:] if argv is None else list(argv)
+  if argv[:2] == ["--detect", "--"]:
+    return detect(argv[2:])
+  p = argparse.ArgumentParser(prog="python experiments/published.py", description=__doc__,
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
+  p.add_argument("runs", nargs="+")
+  p.add_argument("--out", default=str(DEFAULT_OUT))
+  p.add_argument("--note", default="", help="free text stored beside the results (e.g. the commit run on)")
+  args = p.parse_args(argv)
+  out = pathlib.Path(args.out)
+  out.mkdir(parents=True, exist_ok=True)
+  path = out / "summary.json"
+  agents = json.loads(path.read_text())["agents"] if path.exists() else {}
+  for run in args.runs:
+    for report in _reports(pathlib.Path(run)):
+      label, seat = _label(report["target"])
+      s = summarise(report, report["iterations_run"])
+      s.update({"game": report["game"] if "game" in report else report["config"].get("game"), "label": label,
+                "manifest_seat": seat, "target_seat": report["config"]["target_seat"],
+                "seeds": report["seeds"]["count"], "tdsr": report["tdsr"],
+                "confirmed_tdsr": report.get("confirmed_tdsr"), "run": str(run), "note": args.note})
+      agents[report["target"]] = s
+  tmp = path.with_suffix(".json.tmp")
+  tmp.write_text(json.dumps({"agents": agents}, indent=1, allow_nan=False))
+  os.replace(tmp, path)
+  _plot(agents, out / "tdsr.png")
+  for name, s in agents.items():
+    print(f"{name} ({s['label']}, seat {s['target_seat']}): raw {s['verdict']} {s['seeds_with_raw_find']}/"
+          f"{s['seeds']}, confirmed {s['confirmed_verdict']} {s['seeds_with_confirmed_find']}/{s['seeds']}, "
+          f"{s['iterations_run']} iterations, TDSR {s['tdsr_at']}, confirmed {s['confirmed_tdsr_at']}")
+  return 0
+
+
+def _plot(agents: dict, path: pathlib.Path) -> None:
+  import matplotlib
+  matplotlib.use("Agg")
+  import matplotlib.pyplot as plt
+  import numpy as np
+
+  games = sorted({s["game"] for s in agents.values()})
+  fig, axes = plt.subplots(1, len(games), figsize=(4.5 * len(games), 3.4), squeeze=False)
+  for ax, g in zip(axes[0], games):
+    for name, s in agents.items():
+      if s["game"] != g:
+        continue
+      short = name.split("/", 1)[-1]
+      x = np.arange(1, len(s["tdsr"]) + 1)
+      line, = ax.plot(x, np.asarray(s["tdsr"]) * 100, label=f"{short} ({s['label']}) raw")
+      if s.get("confirmed_tdsr"):
+        ax.plot(x, np.asarray(s["confirmed_tdsr"]) * 100, ls="--", color=line.get_color(), label="  confirmed")
+    ax.set_title(g)
+    ax.set_xlabel("iteration")
+    ax.set_ylabel("TDSR (%)")
+    ax.set_ylim(-2, 102)
+    ax.legend(fontsize=6)
+  fig.tight_layout()
+  fig.savefig(path, dpi=100)
+  plt.close(fig)
+
+
+if __name__ == "__main__":
+  sys.exit(main())
