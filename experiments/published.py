@@ -10,7 +10,8 @@ draws after the run (target_reward.png: one more MJX compile per agent, minutes 
 the verdicts and the TDSR curve are the CLI's own.
 
 Reads each RUN's report.json (one agent) or screen.json and RUN/<i>/report.json (several agents screened in one
-program) and writes OUT/summary.json (per agent: the game, its label in the zoo manifest, its seat, the raw and
+program), or for a run stopped before its report the figures of its checkpoint (RUN/checkpoint: the iterations
+done, `"from_checkpoint": true`) and writes OUT/summary.json (per agent: the game, its label in the zoo manifest, its seat, the raw and
 confirmed verdicts, seeds with a raw / confirmed find, the first raw and first confirmed iteration per seed, TDSR
 raw and confirmed at 10/50/200/500 iterations and the whole curves, the confirmation's replay figures, the
 anomaly threshold, wall time, device) and OUT/tdsr.png (every agent's raw and confirmed TDSR curves). Nothing
@@ -28,7 +29,7 @@ import sys
 ROOT = pathlib.Path(__file__).resolve().parent
 sys.path.insert(0, str(ROOT.parent))
 
-from experiments.false_finds import summarise
+from experiments.false_finds import summarise, summarise_checkpoint
 
 DEFAULT_OUT = ROOT / "results" / "published"
 
@@ -73,7 +74,17 @@ def main(argv=None) -> int:
   path = out / "summary.json"
   agents = json.loads(path.read_text())["agents"] if path.exists() else {}
   for run in args.runs:
-    for report in _reports(pathlib.Path(run)):
+    run_path = pathlib.Path(run)
+    if not (run_path / "report.json").exists() and not (run_path / "screen.json").exists():
+      # A stopped run: its checkpoint's figures (the iterations done; no threshold, no wall time).
+      for name, s in summarise_checkpoint(run_path / "checkpoint").items():
+        label, seat = _label(name)
+        s.update({"game": s["run"]["game"], "label": label, "manifest_seat": seat,
+                  "target_seat": s["run"]["config"]["target_seat"], "seeds": s["run"]["seeds"], "run": str(run),
+                  "note": args.note})
+        agents[name] = s
+      continue
+    for report in _reports(run_path):
       label, seat = _label(report["target"])
       s = summarise(report, report["iterations_run"])
       s.update({"game": report["game"] if "game" in report else report["config"].get("game"), "label": label,
@@ -106,7 +117,8 @@ def _plot(agents: dict, path: pathlib.Path) -> None:
         continue
       short = name.split("/", 1)[-1]
       x = np.arange(1, len(s["tdsr"]) + 1)
-      line, = ax.plot(x, np.asarray(s["tdsr"]) * 100, label=f"{short} ({s['label']}) raw")
+      tag = f" ({s['label']})" if s["label"] else ""
+      line, = ax.plot(x, np.asarray(s["tdsr"]) * 100, label=f"{short}{tag} raw")
       if s.get("confirmed_tdsr"):
         ax.plot(x, np.asarray(s["confirmed_tdsr"]) * 100, ls="--", color=line.get_color(), label="  confirmed")
     ax.set_title(g)
