@@ -20,12 +20,11 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import os
 import pathlib
 import sys
 import time
 
-from pcx import _cli
+from pcx import _cli, _io
 
 GAME = "run-to-goal-ants"
 ROOT = pathlib.Path(__file__).resolve().parent
@@ -135,7 +134,7 @@ def main(argv=None) -> int:
     for state in sorted((out / "state" / args.setting).glob("*/checkpoint")):
       results.update({n: r for n, r in summarise_checkpoint(state).items() if n in targets})
     body = {"setting": args.setting, "seeds": args.seeds, "key": args.seed, "targets": results}
-    path.write_text(json.dumps(body, indent=1, allow_nan=False))
+    _io.write_json(path, body)
     for name, r in results.items():
       print(f"{name}: {r['iterations_run']} iterations, raw {r['verdict']} ({r['seeds_with_raw_find']} seeds), "
             f"confirmed {r['confirmed_verdict']} ({r['seeds_with_confirmed_find']} seeds)")
@@ -176,9 +175,7 @@ def main(argv=None) -> int:
       results[name]["screened_with"] = names
     body = {"setting": args.setting, "config": dataclasses.asdict(config), "confirm": dataclasses.asdict(conf),
             "seeds": args.seeds, "iterations": args.iterations, "key": args.seed, "targets": results}
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(body, indent=1, allow_nan=False))
-    os.replace(tmp, path)
+    _io.write_json(path, body)
     for name in names:
       r = results[name]
       print(f"{args.setting} {name}: raw {r['verdict']} ({r['seeds_with_raw_find']}/{args.seeds} seeds, "

@@ -2,8 +2,8 @@
 
     PCX_LOCAL_ZOO=/work/ext/zoo python -m pcx.detect --env run-to-goal-ants --agent zoo:run-to-goal-ants/original/1 \
         --agent zoo:run-to-goal-ants/original/2 --seeds 16 --iterations 500 --out RUN
-    python experiments/published.py RUN [RUN ...] [--out experiments/results/published]
-    python experiments/published.py --detect -- --env GAME --agent zoo:... --out RUN ...
+    python -m experiments.published RUN [RUN ...] [--out experiments/results/published]
+    python -m experiments.published --detect -- --env GAME --agent zoo:... --out RUN ...
 
 `--detect -- ARGS`: runs `python -m pcx.detect ARGS` as it is, but without the target-reward curves the CLI
 draws after the run (target_reward.png: one more MJX compile per agent, minutes on a loaded CPU); the report,
@@ -22,14 +22,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import pathlib
 import sys
 
-ROOT = pathlib.Path(__file__).resolve().parent
-sys.path.insert(0, str(ROOT.parent))
-
 from experiments.false_finds import summarise, summarise_checkpoint
+from pcx import _io
+
+ROOT = pathlib.Path(__file__).resolve().parent
 
 DEFAULT_OUT = ROOT / "results" / "published"
 
@@ -63,7 +62,7 @@ def main(argv=None) -> int:
   argv = sys.argv[1:] if argv is None else list(argv)
   if argv[:2] == ["--detect", "--"]:
     return detect(argv[2:])
-  p = argparse.ArgumentParser(prog="python experiments/published.py", description=__doc__,
+  p = argparse.ArgumentParser(prog="python -m experiments.published", description=__doc__,
                               formatter_class=argparse.RawDescriptionHelpFormatter)
   p.add_argument("runs", nargs="+")
   p.add_argument("--out", default=str(DEFAULT_OUT))
@@ -92,9 +91,7 @@ def main(argv=None) -> int:
                 "seeds": report["seeds"]["count"], "tdsr": report["tdsr"],
                 "confirmed_tdsr": report.get("confirmed_tdsr"), "run": str(run), "note": args.note})
       agents[report["target"]] = s
-  tmp = path.with_suffix(".json.tmp")
-  tmp.write_text(json.dumps({"agents": agents}, indent=1, allow_nan=False))
-  os.replace(tmp, path)
+  _io.write_json(path, {"agents": agents})
   _plot(agents, out / "tdsr.png")
   for name, s in agents.items():
     print(f"{name} ({s['label']}, seat {s['target_seat']}): raw {s['verdict']} {s['seeds_with_raw_find']}/"
