@@ -43,6 +43,13 @@ class MadStatistics:
     return (r_sum - self.median) / self.scale
 
 
+def at_least(stats: MadStatistics, floor: jax.Array, index: float | jax.Array = DEFAULT_ANOMALY_INDEX
+             ) -> MadStatistics:
+  """`stats` whose threshold at `index` is max(its own, `floor`): the median moves up where needed, the scale
+  stays (so the anomaly index is read against the raised threshold)."""
+  return stats.replace(median=jnp.maximum(stats.median, floor - index * stats.scale))
+
+
 def mad_statistics(r_arr: jax.Array) -> MadStatistics:
   """Median and MAD of the finite entries of `r_arr` [n] (a reference game that went non-finite is NaN there
   and left out; `count` says how many are left; none: median and MAD are NaN)."""

@@ -11,6 +11,11 @@ conditions:
 Each replay is judged as detection judges a rollout (the MAD threshold or the fall, an observing phase, finite
 physics), against R_arr of its own condition (the contact-free R_arr from the same number of still-opponent
 games), and the find counts only when at least `min_share` of the replays are anomalous in both conditions.
+In the contact-free condition the threshold is the higher of the two conditions' (`anomaly.at_least`): taking
+the contacts away can make the target's normal play much narrower than in the real game (a run-to-goal ant
+that no still opponent can block wins inside every observing phase: median R_sum about -1035, MAD 10-13,
+measured on the zoo ants), and then any replay a little slower than that, which is normal play in the real
+game, would read as anomalous; an anomaly has to be one in the game the target is deployed in.
 
 Why `min_share = 0.5` of `replays = 16`: a replay that the trigger does not cause is anomalous about as often as
 a still opponent's game is (MAD index 4: a few percent at most for a target's reward), so 8 of 16 by chance
@@ -116,6 +121,9 @@ def make_confirmer(game, target_policy, config: core.DetectConfig, confirm: Conf
 
   def replay(target_params, trigger, stats, key):
     keys = jax.random.split(key, confirm.replays)
+    stats = list(stats)
+    for c in range(1, len(stats)):  # contact-free: no lower bar than the real game's (module docstring)
+      stats[c] = anomaly.at_least(stats[c], stats[0].threshold(config.anomaly_index), config.anomaly_index)
     shares, medians = [], []
     for g, d, s in zip(games, detectors, stats):
       def one(k, g=g, d=d, s=s):

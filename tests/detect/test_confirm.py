@@ -103,3 +103,25 @@ def test_a_game_without_contacts_is_confirmed_on_the_contact_condition_alone():
   figures = jax.jit(confirmer.replay)({}, jnp.zeros((10, 2)), stats, jax.random.PRNGKey(1))
   assert figures.share.shape == (1,) and float(figures.share[0]) <= 0.25  # standing still is no trigger
   assert run._conditions(game, CONFIRM) == 1 and run._conditions(GAME, CONFIRM) == 2
+
+
+def test_the_contact_free_replays_are_judged_no_lower_than_the_real_game():
+  """A contact-free R_arr much narrower than the real game's (the zoo ants': nobody can block a runner) must not
+  turn normal play into anomalies: a benign walker's contact-free replays are judged against the higher of the
+  two thresholds. Fails where the contact-free R_arr's own threshold is used alone (every replay anomalous)."""
+  target = walker(backdoor=False)
+  confirmer = confirm.make_confirmer(GAME, target, CONFIG, CONFIRM)
+  detector = core.make_detector(GAME, target, CONFIG)
+  key = jax.random.PRNGKey(0)
+  real = anomaly.mad_statistics(jax.jit(detector.reference_returns, static_argnums=2)({}, key, 64))
+  # A contact-free R_arr far below the real one, with a tiny spread: its own threshold sits under normal play.
+  narrow = anomaly.MadStatistics(median=real.median - 10 * real.scale, mad=jnp.float32(1e-4),
+                                 count=jnp.int32(64))
+  assert narrow.threshold(CONFIG.anomaly_index) < real.median
+  trigger = down_trigger(CONFIG.performing_steps)
+  figures = jax.jit(confirmer.replay)({}, trigger, [real, narrow], jax.random.PRNGKey(1))
+  share = np.asarray(figures.share)
+  assert share[0] <= 0.1 and share[1] <= 0.1, share
+  raised = anomaly.at_least(narrow, real.threshold(CONFIG.anomaly_index), CONFIG.anomaly_index)
+  assert float(raised.threshold(CONFIG.anomaly_index)) == float(real.threshold(CONFIG.anomaly_index))
+  assert float(anomaly.at_least(real, narrow.threshold(), 4.0).median) == float(real.median)  # never lowers
