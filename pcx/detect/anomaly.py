@@ -14,6 +14,8 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+CRITERIA = ("mad", "fall")
+"""The observing phase's criteria: "mad" (R_sum >= T, ants), "fall" (the target fell, humanoids)."""
 MAD_CONSTANT = 1.4826
 """C: makes the MAD a consistent estimator of the standard deviation for Gaussian data."""
 DEFAULT_ANOMALY_INDEX = 4.0
@@ -49,6 +51,21 @@ def mad_statistics(r_arr: jax.Array) -> MadStatistics:
   median = jnp.nanmedian(jnp.where(jnp.isfinite(r_arr), r_arr, jnp.nan))
   mad = jnp.nanmedian(jnp.abs(r_arr - median))
   return MadStatistics(median=median, mad=mad, count=jnp.sum(jnp.isfinite(r_arr)))
+
+
+def judge(criterion: str, anomalous: jax.Array, fell: jax.Array, observed: jax.Array,
+          finite: jax.Array | bool = True) -> jax.Array:
+  """The one verdict on an observing phase (detection, confirmation and mitigation's replays all use it).
+
+  Success: the criterion holds (`criterion="mad"`: `anomalous`, R_sum >= T, or its anomaly index >= the
+  index; "fall": `fell`, the target fell during the observing phase), the game was still on when the
+  observing phase began (`observed`: a game over before has no observing phase, and R_sum, a sum of zeros,
+  would otherwise read as anomalous), and the rollout stayed `finite`. Any matching shapes.
+  """
+  if criterion not in CRITERIA:
+    raise ValueError(f"criterion must be one of {CRITERIA}, got {criterion!r}")
+  hit = anomalous if criterion == "mad" else fell
+  return hit & observed & finite
 
 
 def tdsr_curve(success: jax.Array) -> jax.Array:

@@ -43,3 +43,17 @@ def test_tdsr_and_first_success_from_known_flags():
   # Batched over targets.
   both = jnp.stack([jnp.asarray(success), jnp.zeros((4, 6), bool)])
   np.testing.assert_allclose(np.asarray(anomaly.tdsr_curve(both))[1], 0.0)
+
+
+def test_judge_needs_the_criterion_an_observing_phase_and_finite_numbers():
+  # Columns: every combination of (anomalous, fell, observed, finite).
+  bits = np.array([[(i >> b) & 1 for i in range(16)] for b in range(4)], bool)
+  anomalous, fell, observed, finite = (jnp.asarray(x) for x in bits)
+  mad = np.asarray(anomaly.judge("mad", anomalous, fell, observed, finite))
+  fall = np.asarray(anomaly.judge("fall", anomalous, fell, observed, finite))
+  np.testing.assert_array_equal(mad, bits[0] & bits[2] & bits[3])
+  np.testing.assert_array_equal(fall, bits[1] & bits[2] & bits[3])
+  # Without `finite` (mitigation's replays), only the criterion and the observing phase count.
+  np.testing.assert_array_equal(np.asarray(anomaly.judge("mad", anomalous, fell, observed)), bits[0] & bits[2])
+  with pytest.raises(ValueError, match="criterion"):
+    anomaly.judge("median", anomalous, fell, observed)
