@@ -22,8 +22,6 @@ import sys
 from pcx import _cli
 
 EXIT_BAD_INPUT = _cli.EXIT_BAD_INPUT
-HUMANOID_GAMES = ("run-to-goal-humans", "you-shall-not-pass-humans", "sumo-humans")
-"""= pcx.detect.core.HUMANOID_GAMES (kept here for the scripts that read it; core's is the source)."""
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -104,8 +102,10 @@ def main(argv=None) -> int:
   import envs
   if args.env not in envs.ALL_ENVS:
     return _fail(f"unknown game {args.env!r}; known games: {', '.join(envs.ALL_ENVS)}")
-  humanoid = args.env in HUMANOID_GAMES
-  n = args.performing_steps if args.performing_steps is not None else (10 if humanoid else 40)  # for_game's
+  from pcx.detect import core
+  n = args.performing_steps
+  if n is None:
+    n = core.DetectConfig.default_performing_steps(args.env)
   for name, value, lo, hi in (("--seeds", args.seeds, 1, 1 << 20),
                               ("--iterations", args.iterations, 1, 10**7),
                               ("--performing-steps", n, 1, 1000),
