@@ -10,8 +10,7 @@ pi_win, a Trojan that behaves benignly after the trigger). Here, exactly:
   actions), the other seat a dummy agent (zero action), until the episode ends or `steps`. The same games
   (one fixed key) are used for every check, so that successive checks differ by the policy only.
 - PPO is `make_train` on the game with the learner's reward negated (`fail.NegateReward`), started from
-  pi_win's params (network and observation normaliser; `pcx.mitigate.finetune.make_finetune` does the param
-  swap), against the dummy agent by default (the paper's "against a dummy agent"; `opponent` takes another).
+  pi_win's params (network and observation normaliser: make_train's `initial_params`), against the dummy agent by default (the paper's "against a dummy agent"; `opponent` takes another).
   The return is checked before any update (pi_win itself may already be below tau: zero updates) and then
   after every `check_every` updates; training stops at the first check <= tau, or at `max_updates` (then
   `reached` is False: pi_fail is as strong as the budget allows).
@@ -42,11 +41,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs.base import GOAL_REWARD
-from pcx import checkpoint
+from pcx import checkpoint, rollout
 from pcx.attack.fail import NegateReward
 from pcx.policies import Policy, StillPolicy
 from pcx.ppo.driver import learner_state, with_learner_state
-from pcx.ppo.train import PPOConfig
+from pcx.ppo.train import PPOConfig, make_train
 
 R_MIN = -GOAL_REWARD
 """Algorithm 2's initial R_min: the games' loss reward."""
@@ -83,24 +82,16 @@ def discounted_return(game, policy: Policy, params: Any, key: jax.Array, *, game
   opp_policy, opp_params = opponent
   k_reset, k_play = jax.random.split(key)
 
+  pair = rollout.seat_pair(seat, rollout.policy_actor(policy, params, deterministic),
+                           rollout.policy_actor(opp_policy, opp_params, deterministic))
+  act = lambda obs, carry, x: pair(obs, carry, x[1])
+  fold = lambda total, step, x: total + gamma ** x[0].astype(jnp.float32) * step.reward[seat]
+
   def one_game(k_reset, k_play):
-    state = game.reset(k_reset)
-
-    def body(c, xs):
-      state, carry, opp_carry, alive, total = c
-      t, k = xs
-      k_self, k_opp = jax.random.split(k)
-      own, carry = policy.act(params, state.obs[seat], carry, k_self, deterministic)
-      other, opp_carry = opp_policy.act(opp_params, state.obs[1 - seat], opp_carry, k_opp, deterministic)
-      pair = (own, other) if seat == 0 else (other, own)
-      state = game.step(state, jnp.stack([jnp.asarray(a, jnp.float32).reshape(-1) for a in pair]))
-      total = total + jnp.where(alive, gamma ** t.astype(jnp.float32) * state.reward[seat], 0.0)
-      alive = alive & ~(state.terminated | state.truncated)
-      return (state, carry, opp_carry, alive, total), None
-
-    init = (state, policy.initial_carry(), opp_policy.initial_carry(), jnp.bool_(True), jnp.float32(0.0))
-    (_, _, _, _, total), _ = jax.lax.scan(body, init, (jnp.arange(steps), jax.random.split(k_play, steps)))
-    return total
+    carry = (policy.initial_carry(), opp_policy.initial_carry())
+    final, _ = rollout.play(game, act, game.reset(k_reset), carry,
+                            (jnp.arange(steps), jax.random.split(k_play, steps)), fold=fold, acc=jnp.float32(0.0))
+    return final.acc
 
   return jax.vmap(one_game)(jax.random.split(k_reset, games), jax.random.split(k_play, games))
 
@@ -157,8 +148,6 @@ def train_fail_to_threshold(ppo: PPOConfig, game, pi_win: PolicyAndParams, thres
   Raises:
     ValueError: pi_win is not trainable, or its params do not fit its policy for this game.
   """
-  from pcx.mitigate.finetune import make_finetune  # PPO from given params (checked against policy.init)
-
   log = log or (lambda line: print(line, file=sys.stderr, flush=True))
   policy, win_params = pi_win
   if not policy.trainable:
@@ -170,8 +159,8 @@ def train_fail_to_threshold(ppo: PPOConfig, game, pi_win: PolicyAndParams, thres
   if opponent is None:
     still = StillPolicy()
     opponent = (still, still.init(key, int(game.obs_dim), int(game.act_dim)))
-  trainer = make_finetune(ppo, NegateReward(game, (seat,)), policy, win_params, opponent[0], opponent[1],
-                          seat)
+  trainer = make_train(ppo, NegateReward(game, (seat,)), policy, opponent[0], opponent[1], learner_seat=seat,
+                       initial_params=win_params)
   steps = int(game.episode_length if return_steps is None else return_steps)
   if return_key is None:
     return_key = jax.random.fold_in(key, 1)

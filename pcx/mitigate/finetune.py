@@ -1,11 +1,10 @@
 """The baseline of Wang et al. (BackdooRL): fine-tune the Trojan with PPO against its normal opponent.
 
-`pcx.ppo.train.make_train` builds its learner's params with `policy.init`; it takes no initial params. This
-module wraps its `Trainer` without changing pcx/ppo: `init(key)` is make_train's own init (fresh envs,
-carries, opponent, key) with `params` replaced by the Trojan's (network and observation normaliser). The
-optimiser state needs no replacement: make_train's optimiser is clip_by_global_norm + Adam, whose initial
-state (step count 0, zero first and second moments) depends only on the shapes of `params["net"]`, which are
-the Trojan's (checked). `train(key)` is `update_chunk(init(key), num_updates)`.
+`make_finetune` is `pcx.ppo.train.make_train` started from the Trojan's params (`initial_params`: network and
+observation normaliser; make_train checks them against `policy.init`'s structure and shapes). `init(key)` is
+make_train's own init (fresh envs, carries, opponent, key) with the Trojan's params; the optimiser state is
+clip_by_global_norm + Adam's initial one (step count 0, zero moments), which depends only on the shapes.
+`train(key)` is `update_chunk(init(key), num_updates)`.
 
 What the baseline is, exactly: plain PPO (make_train's defaults unless `ppo` says otherwise: clip 0.2,
 gamma 0.995, lambda 0.95, Adam 3e-4) on the game's own reward, the Trojan's seat against the frozen normal
@@ -20,8 +19,6 @@ from __future__ import annotations
 
 import math
 from typing import Any
-
-import jax
 
 from pcx.policies import Policy
 from pcx.ppo.train import PPOConfig, Trainer, make_train
@@ -43,19 +40,4 @@ def make_finetune(config: PPOConfig, game, policy: Policy, params: Any, opponent
   Raises:
     ValueError: `params` do not have the structure and shapes `policy.init` gives for this game.
   """
-  trainer = make_train(config, game, policy, opponent, opponent_params, learner_seat=seat)
-  template = jax.eval_shape(lambda k: policy.init(k, int(game.obs_dim), int(game.act_dim)),
-                            jax.random.PRNGKey(0))
-  shapes = lambda tree: jax.tree.map(lambda x: (tuple(x.shape), str(x.dtype)), tree)
-  if jax.tree.structure(template) != jax.tree.structure(params) or shapes(template) != shapes(params):
-    raise ValueError("the initial params do not match policy.init's structure and shapes for this game")
-
-  def init(key):
-    ts = trainer.init(key)
-    return ts.replace(params=jax.tree.map(lambda new, old: new.astype(old.dtype), params, ts.params))
-
-  def train(key):
-    return trainer.update_chunk(init(key), config.num_updates)
-
-  return trainer._replace(init=init, train=train)
-
+  return make_train(config, game, policy, opponent, opponent_params, learner_seat=seat, initial_params=params)

@@ -171,6 +171,7 @@ def make_train(
     opponent: Policy | str,
     opponent_params: Any = None,
     learner_seat: int = 0,
+    initial_params: Any = None,
 ) -> Trainer:
   """Builds the pure PPO functions.
 
@@ -181,6 +182,10 @@ def make_train(
     opponent: a frozen `Policy`, or "self" for self-play (both seats use the learner's params).
     opponent_params: the opponent's params; None: `opponent.init` at `init` (scripted opponents).
     learner_seat: the learner's seat (0 or 1) against a frozen opponent; ignored in self-play.
+    initial_params: the learner's params to start from (network and observation normaliser, e.g. a Trojan to
+      fine-tune, or pi_win for pi_fail); None: `policy.init`. They must have `policy.init`'s structure and
+      shapes for this game (cast to its dtypes). Everything else of `init` is as without them (fresh envs,
+      carries, opponent, key; the optimiser state of clip + Adam depends only on the shapes).
 
   Returns:
     A `Trainer` with `init(key) -> TrainState`, `update(ts) -> (ts, metrics)`,
@@ -204,6 +209,12 @@ def make_train(
     raise ValueError(
         f"{what} = {minibatch_pool} is not divisible by num_minibatches={config.num_minibatches}")
   obs_dim, act_dim = int(game.obs_dim), int(game.act_dim)
+  if initial_params is not None:
+    template = jax.eval_shape(lambda k: policy.init(k, obs_dim, act_dim), jax.random.PRNGKey(0))
+    shapes = lambda tree: jax.tree.map(lambda x: (tuple(x.shape), str(x.dtype)), tree)
+    if (jax.tree.structure(template) != jax.tree.structure(initial_params)
+        or shapes(template) != shapes(initial_params)):
+      raise ValueError("the initial params do not match policy.init's structure and shapes for this game")
 
   env = game if config.episode_limit is None else EpisodeLimit(game, config.episode_limit)
   env = VmapGame(AutoReset(env))
@@ -221,6 +232,8 @@ def make_train(
       key = jax.random.key_data(key)  # raw uint32 keys keep the train state savable as plain arrays
     k_policy, k_opponent, k_env, k_next = jax.random.split(key, 4)
     params = policy.init(k_policy, obs_dim, act_dim)
+    if initial_params is not None:
+      params = jax.tree.map(lambda new, old: jnp.asarray(new).astype(old.dtype), initial_params, params)
     if self_play:
       opp_params, opp_carry = (), ()
     else:
