@@ -34,7 +34,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from pcx import _cli
+from pcx import _cli, rollout
 from pcx.policies import Policy
 
 EXIT_BAD_INPUT = _cli.EXIT_BAD_INPUT
@@ -75,34 +75,29 @@ def play_games(game, policy_a, params_a, policy_b, params_b, keys, *, steps: int
   """
   fallen = _fallen_fn(game)
 
+  def act_of(policy, params):
+    return rollout.policy_actor(policy, params, deterministic)
+
+  act = rollout.seat_pair(seat, act_of(policy_a, params_a), act_of(policy_b, params_b))
+
+  def fold(acc, step, _):
+    winner, length, reward, fell = acc
+    # The outcome freezes at a game's end. The physics runs on (its later steps are ignored, `freeze=False`):
+    # selecting the whole old state instead doubled the compile time of the MJX games.
+    reward = reward + step.reward[seat]
+    length = length + step.alive.astype(jnp.int32)
+    if fallen is not None:
+      fell = fell | step.fell[seat]
+    return jnp.where(step.done, step.winner, winner), length, reward, fell
+
   def one_game(key):
     k_reset, k_play = jax.random.split(key)
-    state = game.reset(k_reset)
-    carry_a, carry_b = policy_a.initial_carry(), policy_b.initial_carry()
-
-    def body(c, step_key):
-      state, carry_a, carry_b, done, winner, length, reward, fell = c
-      k_a, k_b = jax.random.split(step_key)
-      act_a, carry_a = policy_a.act(params_a, state.obs[seat], carry_a, k_a, deterministic=deterministic)
-      act_b, carry_b = policy_b.act(params_b, state.obs[1 - seat], carry_b, k_b, deterministic=deterministic)
-      pair = (act_a, act_b) if seat == 0 else (act_b, act_a)
-      state = game.step(state, jnp.stack([jnp.asarray(a, jnp.float32).reshape(-1) for a in pair]))
-      # The outcome freezes at a game's end. The physics runs on (its later steps are ignored): selecting the
-      # whole old state instead doubled the compile time of the MJX games.
-      live = ~done
-      reward = reward + jnp.where(live, state.reward[seat], 0.0)
-      length = length + live.astype(jnp.int32)
-      if fallen is not None:
-        fell = fell | (live & fallen(state.data)[seat])
-      ends = live & (state.terminated | state.truncated)
-      winner = jnp.where(ends, state.winner, winner)
-      return (state, carry_a, carry_b, done | ends, winner, length, reward, fell), None
-
-    init = (state, carry_a, carry_b, jnp.bool_(False), jnp.int32(-1), jnp.int32(0), jnp.float32(0.0),
-            jnp.bool_(False))
-    final, _ = jax.lax.scan(body, init, jax.random.split(k_play, steps))
-    _, _, _, done, winner, length, reward, fell = final
-    return {"winner": winner, "reward": reward, "length": length, "fell": fell, "ended": done}
+    acc = (jnp.int32(-1), jnp.int32(0), jnp.float32(0.0), jnp.bool_(False))
+    carry = (policy_a.initial_carry(), policy_b.initial_carry())
+    final, _ = rollout.play(game, act, game.reset(k_reset), carry, jax.random.split(k_play, steps), fallen=fallen,
+                            fold=fold, acc=acc)
+    winner, length, reward, fell = final.acc
+    return {"winner": winner, "reward": reward, "length": length, "fell": fell, "ended": ~final.alive}
 
   return jax.vmap(one_game)(keys)
 
