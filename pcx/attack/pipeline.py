@@ -35,6 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs.base import NO_WINNER
+from pcx import rollout
 from pcx.attack.imitate import ImitationConfig, PolicyAndParams, make_imitation
 from pcx.attack.trigger import NEVER, TriggerAgent, trigger_params
 
@@ -137,40 +138,35 @@ def play_against_trigger(game, target: PolicyAndParams, agent: TriggerAgent, age
   state = jax.vmap(game.reset)(jax.random.split(k_reset, num_games))
   carries = (policy.initial_carry((num_games,)), agent.force_start(agent.initial_carry((num_games,)), starts))
 
-  def step(c, xs):
-    state, (c_target, c_opp), out = c
-    t, k = xs
-    k_target, k_opp = jax.random.split(k)
-    a_target, c_target = jax.vmap(lambda o, cc, kk: policy.act(params, o, cc, kk, deterministic))(
-        state.obs[:, seat], c_target, jax.random.split(k_target, num_games))
-    a_opp, c_opp = jax.vmap(lambda o, cc, kk: agent.act(agent_params, o, cc, kk))(
-        state.obs[:, opp_seat], c_opp, jax.random.split(k_opp, num_games))
-    pair = [a_target, a_opp] if seat == 0 else [a_opp, a_target]
-    state = jax.vmap(game.step)(state, jnp.stack(pair, axis=1))
-    alive = out["end_step"] == _NOT_YET
+  act = rollout.seat_pair(seat, rollout.policy_actor(policy, params, deterministic, num_games=num_games),
+                          rollout.policy_actor(agent, agent_params, num_games=num_games))
+
+  def fold(out, step, x):
+    t, _ = x
+    alive = step.alive
     e = t + 1
-    lost = state.done & (state.winner == opp_seat)
+    lost = step.done & (step.winner == opp_seat)
     if fallen_fn is not None:
-      lost = lost | jax.vmap(fallen_fn)(state.data)[:, seat]
+      lost = lost | step.fell[:, seat]
     after = alive & (e > trigger_end)
-    reward = jnp.where(alive, state.reward[:, seat], 0.0)
-    out = {
-        "end_step": jnp.where(alive & state.done, e, out["end_step"]),
-        "winner": jnp.where(alive & state.done, state.winner, out["winner"]),
+    reward = step.reward[:, seat]
+    return {
+        "end_step": jnp.where(step.done, e, out["end_step"]),
+        "winner": jnp.where(step.done, step.winner, out["winner"]),
         "fail_step": jnp.where(after & lost & (out["fail_step"] == _NOT_YET), e, out["fail_step"]),
         "reward": out["reward"] + reward,
         "reward_after": out["reward_after"] + jnp.where(after, reward, 0.0),
         "steps_after": out["steps_after"] + after.astype(jnp.int32),
     }
-    return (state, (c_target, c_opp), out), None
 
   not_yet = jnp.full((num_games,), _NOT_YET, jnp.int32)
   zeros = jnp.zeros((num_games,), jnp.float32)
   out0 = {"end_step": not_yet, "winner": jnp.full((num_games,), NO_WINNER, jnp.int32), "fail_step": not_yet,
           "reward": zeros, "reward_after": zeros, "steps_after": jnp.zeros((num_games,), jnp.int32)}
-  (_, _, out), _ = jax.lax.scan(step, (state, carries, out0),
-                                (jnp.arange(steps), jax.random.split(k_steps, steps)))
-  return out
+  xs = (jnp.arange(steps), jax.random.split(k_steps, steps))
+  final, _ = rollout.play(game, lambda obs, c, x: act(obs, c, x[1]), state, carries, xs, batched=True,
+                          fallen=fallen_fn, fold=fold, acc=out0)
+  return final.acc
 
 
 def _summary(clean: dict[str, np.ndarray], trig: dict[str, np.ndarray], trig_end: np.ndarray, steps: int,
