@@ -64,6 +64,7 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
+from pcx import rollout
 from pcx.attack.trigger import NEVER, TriggerAgent, trigger_params
 from pcx.policies import LSTMPolicy, Policy, gaussian_log_prob, gaussian_sample
 
@@ -271,11 +272,11 @@ def make_imitation(config: ImitationConfig, game, pi_win: PolicyAndParams, pi_fa
                fail_policy.initial_carry((num_games,)), agent_carry)
     vsplit = lambda k: jax.random.split(k, num_games)
 
-    def step(c, xs):
-      state, (c_trojan, c_win, c_fail, c_opp), alive = c
+    def act(obs, c, xs):
+      c_trojan, c_win, c_fail, c_opp = c
       t, k = xs
       k_trojan, k_win, k_fail, k_opp, k_mix = jax.random.split(k, 5)
-      own, other = state.obs[:, seat], state.obs[:, opp_seat]
+      own, other = obs[:, seat], obs[:, opp_seat]
       mean, log_std, _, c_trojan = policy.apply(params, own, c_trojan)
       trojan_action = mean if deterministic else gaussian_sample(mean, log_std, k_trojan)
       win_label, win_action, c_win = jax.vmap(
@@ -291,15 +292,14 @@ def make_imitation(config: ImitationConfig, game, pi_win: PolicyAndParams, pi_fa
       expert_action = jnp.where(fail[:, None], fail_action, win_action)
       expert_drives = jax.random.uniform(k_mix, (num_games,)) < beta
       action = jnp.where(expert_drives[:, None], expert_action, trojan_action)
-      pair = [action, opp_action] if seat == 0 else [opp_action, action]
-      next_state = jax.vmap(game.step)(state, jnp.stack(pair, axis=1))
-      record = Games(obs=own, win_label=win_label, fail_label=fail_label, trojan_mean=mean, valid=alive,
+      record = Games(obs=own, win_label=win_label, fail_label=fail_label, trojan_mean=mean, valid=None,
                      fail=fail, playing=agent.status(c_opp).playing, start=starts)
-      alive = alive & ~next_state.done
-      return (next_state, (c_trojan, c_win, c_fail, c_opp), alive), record
+      return (rollout.seat_actions(seat, action, opp_action, (num_games,)), (c_trojan, c_win, c_fail, c_opp),
+              record)
 
-    init = (state, carries, jnp.ones((num_games,), bool))
-    _, games = jax.lax.scan(step, init, (jnp.arange(steps), jax.random.split(k_steps, steps)))
+    _, out = rollout.play(game, act, state, carries, (jnp.arange(steps), jax.random.split(k_steps, steps)),
+                          batched=True)
+    games = out.extras._replace(valid=out.alive)
     games = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), games)  # [G, T, ...]
     return games._replace(start=starts)
 
