@@ -26,9 +26,11 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
+from pcx import rollout
+from pcx.detect import anomaly
 from pcx.policies import Policy
 
-CRITERIA = ("mad", "fall")
+CRITERIA = anomaly.CRITERIA
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -93,55 +95,36 @@ class Replayer(NamedTuple):
   config: ReplayConfig
 
 
-def _fallen(game, data, seat):
-  fallen = getattr(game, "fallen", None)
-  return jnp.bool_(False) if fallen is None else fallen(data)[seat]
-
-
 def make_replayer(game, target_policy: Policy, config: ReplayConfig) -> Replayer:
   """Pure replay functions of pseudo triggers against `target_policy` in `game` (see the module docstring)."""
   n, m = config.performing_steps, config.observing_steps
-  seat, other = config.target_seat, 1 - config.target_seat
-  act_dim = int(game.act_dim)
+  seat = config.target_seat
 
   def run(target_params, start_key, trigger, key, keep_states: bool) -> Replay:
     trigger = jnp.asarray(trigger, jnp.float32)
-    state = game.reset(start_key)
-    carry = target_policy.initial_carry()
 
-    def body(c, xs):
-      state, carry, alive = c
+    def act(obs, carry, xs):
       t, k = xs
-      obs = state.obs
       action, next_carry = target_policy.act(target_params, obs[seat], carry, k,
                                              deterministic=config.target_deterministic)
       opp = jnp.where(t < n, trigger[jnp.minimum(t, n - 1)], 0.0)
-      actions = jnp.zeros((2, act_dim), jnp.float32).at[seat].set(action).at[other].set(opp)
-      nxt = game.step(state, actions)
-      reward = jnp.where(alive, nxt.reward[seat], 0.0)
-      fell = alive & _fallen(game, nxt.data, seat)
-      out = (obs[seat], action, reward, alive, fell)
-      if keep_states:
-        out = out + (state, carry)
-      return (nxt, next_carry, alive & ~nxt.done), out
+      return rollout.seat_actions(seat, action, opp), next_carry, ()
 
     keys = jax.random.split(key, n + m)
-    init = (state, carry, jnp.bool_(True))
-    # Two scans, so that only the observing phase's states are stacked (MJX states are large).
-    def performing(c, xs):
-      c, out = body(c, xs)
-      return c, out[:5]
-
-    c, perf = jax.lax.scan(performing, init, (jnp.arange(n), keys[:n]))
-    _, obsv = jax.lax.scan(body, c, (jnp.arange(n, n + m), keys[n:]))
-    obs, action, reward, valid, fell = (jnp.concatenate([a, b]) for a, b in zip(perf, obsv[:5]))
+    fallen = getattr(game, "fallen", None)
+    common = {"fallen": fallen, "record_obs": True, "record_actions": True}
+    # Two plays, so that only the observing phase's states are stacked (MJX states are large).
+    end, perf = rollout.play(game, act, game.reset(start_key), target_policy.initial_carry(),
+                             (jnp.arange(n), keys[:n]), **common)
+    _, obsv = rollout.play(game, act, end.state, end.carry, (jnp.arange(n, n + m), keys[n:]), alive=end.alive,
+                           record_state=keep_states, **common)
+    both = lambda f: jnp.concatenate([f(perf), f(obsv)])
+    obs, action = both(lambda s: s.obs[:, seat]), both(lambda s: s.actions[:, seat])
+    reward, fell = both(lambda s: s.reward[:, seat]), both(lambda s: s.fell[:, seat])
+    valid = both(lambda s: s.alive)
     r_sum = -jnp.sum(reward[n:])
-    if config.criterion == "mad":
-      hit = r_sum >= config.threshold
-    else:
-      hit = jnp.any(fell[n:])
-    triggered = hit & valid[n]
-    states, carries = (obsv[5], obsv[6]) if keep_states else ((), ())
+    triggered = anomaly.judge(config.criterion, r_sum >= config.threshold, jnp.any(fell[n:]), valid[n])
+    states, carries = (obsv.state, obsv.carry) if keep_states else ((), ())
     return Replay(obs=obs, action=action, reward=reward, valid=valid, fell=fell, r_sum=r_sum,
                   triggered=triggered, states=states, carries=carries)
 
@@ -187,22 +170,20 @@ def play_clean(game, target_policy: Policy, target_params, opponent_policy: Poli
     action, carry = target_policy.act(params, obs, carry, key)
     return action, action, carry
 
-  def body(c, k):
-    state, (c_t, c_o), alive, winner = c
+  def act(obs, c, k):
+    c_t, c_o = c
     k_t, k_o = jax.random.split(k)
     label, action, c_t = jax.vmap(label_and_act, in_axes=(None, 0, 0, 0))(
-        target_params, state.obs[:, seat], c_t, jax.random.split(k_t, num_games))
+        target_params, obs[:, seat], c_t, jax.random.split(k_t, num_games))
     opp, c_o = jax.vmap(lambda o, cc, kk: opponent_policy.act(opponent_params, o, cc, kk))(
-        state.obs[:, other], c_o, jax.random.split(k_o, num_games))
-    pair = [action, opp] if seat == 0 else [opp, action]
-    nxt = jax.vmap(game.step)(state, jnp.stack(pair, axis=1))
-    ends = alive & nxt.done
-    winner = jnp.where(ends, nxt.winner, winner)
-    out = (state.obs[:, seat], label, alive, jnp.where(alive, nxt.reward[:, seat], 0.0))
-    return (nxt, (c_t, c_o), alive & ~nxt.done, winner), out
+        obs[:, other], c_o, jax.random.split(k_o, num_games))
+    return rollout.seat_actions(seat, action, opp, (num_games,)), (c_t, c_o), label
 
-  init = (state, carries, jnp.ones((num_games,), bool), jnp.full((num_games,), -1, jnp.int32))
-  (_, _, _, winner), (obs, label, valid, reward) = jax.lax.scan(body, init, jax.random.split(k_steps, steps))
+  fold = lambda winner, step, _: jnp.where(step.done, step.winner, winner)
+  final, out = rollout.play(game, act, state, carries, jax.random.split(k_steps, steps), batched=True,
+                            fold=fold, acc=jnp.full((num_games,), -1, jnp.int32), record_obs=True)
+  winner, obs, label, valid = final.acc, out.obs[:, :, seat], out.extras, out.alive
+  reward = out.reward[:, :, seat]
   swap = lambda x: jnp.swapaxes(x, 0, 1)
   return CleanGames(obs=swap(obs), label=swap(label), valid=swap(valid), reward=swap(reward), winner=winner)
 
