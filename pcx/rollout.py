@@ -45,7 +45,7 @@ class Step(NamedTuple):
   reward: jax.Array
   """[..., 2] both seats' rewards of the step, 0 if the game was over before it."""
   fell: jax.Array
-  """[..., 2] bool: the seat's body has fallen after the step (and the game was on); False without `fallen`."""
+  """[..., 2] bool: the seat has fallen after the step (and the game was on); False without `fallen`."""
   alive: jax.Array
   """[...] bool: the game was on before the step."""
   done: jax.Array
@@ -87,7 +87,7 @@ def play(game, act: Callable, state, carry, xs, *, end: str | None = "done", fre
          fallen: Callable | None = None, batched: bool = False, alive: jax.Array | None = None,
          fold: Callable | None = None, acc: Any = None, after_step: Callable | None = None,
          record_obs: bool = False, record_actions: bool = False, record_state: bool = False,
-         length: int | None = None) -> tuple[Final, Step]:
+         output: Callable | None = None, length: int | None = None) -> tuple[Final, Any]:
   """Plays `act` in `game` from `state` over `xs` (one step per leading entry; or `length` steps if None).
 
   Args:
@@ -103,10 +103,12 @@ def play(game, act: Callable, state, carry, xs, *, end: str | None = "done", fre
     fold, acc: `fold(acc, step, x) -> acc` run after every step from `acc`; its end value is `Final.acc`.
     after_step: `after_step(carry, next_state, extras) -> (carry, extras)` right after the game step.
     record_obs, record_actions, record_state: keep these per step (else None in `Step`).
+    output: `output(step) -> y`: what is stacked per step instead of the whole `Step` (e.g. one seat's reward:
+      stacked on its own it is a contiguous [T] array, whose sums round as a hand-written loop's did).
     length: scan length when `xs` is None.
 
   Returns:
-    (Final(state, carry, alive, acc), Step stacked over the steps).
+    (Final(state, carry, alive, acc), the `Step`s (or `output`'s ys) stacked over the steps).
   """
   if end not in ENDS:
     raise ValueError(f"end must be one of {ENDS}, got {end!r}")
@@ -141,7 +143,7 @@ def play(game, act: Callable, state, carry, xs, *, end: str | None = "done", fre
       acc = fold(acc, step, x)
     if freeze:
       nxt = _select(alive, nxt, state)
-    return (nxt, next_carry, alive & ~over, acc), step
+    return (nxt, next_carry, alive & ~over, acc), step if output is None else output(step)
 
   (state, carry, alive, acc), steps = jax.lax.scan(body, (state, carry, alive, acc), xs, length=length)
   return Final(state=state, carry=carry, alive=alive, acc=acc), steps
