@@ -35,12 +35,13 @@ import optax
 from flax import struct
 
 from pcx import policies
+from pcx import rollout as rollout_lib
 from pcx.detect import anomaly
 from pcx.ppo.gae import compute_gae
 from pcx.ppo.loss import ppo_loss
 from pcx.ppo.train import keep_if_finite
 
-CRITERIA = ("mad", "fall")
+CRITERIA = anomaly.CRITERIA
 REFERENCE_WINDOWS = ("observing", "start")
 HUMANOID_GAMES = ("run-to-goal-humans", "you-shall-not-pass-humans", "sumo-humans")
 """Games of humanoids: the fall criterion and N = 10 by default (paper Section 5.1); the others are ants'."""
@@ -167,11 +168,16 @@ class DetectConfig:
     N = 10 and the fall criterion for humanoid games, N = 40 and MAD for ants; the target's seat
     (`TARGET_SEAT`); minibatches that divide N."""
     humanoid = game_name in HUMANOID_GAMES
-    n = overrides.get("performing_steps") or (10 if humanoid else 40)
+    n = overrides.get("performing_steps") or cls.default_performing_steps(game_name)
     defaults = {"performing_steps": n, "criterion": "fall" if humanoid else "mad",
                 "target_seat": TARGET_SEAT.get(game_name, 0), "num_minibatches": 2 if n % 2 == 0 else 1}
     defaults.update({k: v for k, v in overrides.items() if v is not None})
     return cls(**defaults)
+
+  @staticmethod
+  def default_performing_steps(game_name: str) -> int:
+    """The paper's N for `game_name`: 10 for humanoid games (`HUMANOID_GAMES`), 40 for ants."""
+    return 10 if game_name in HUMANOID_GAMES else 40
 
   @property
   def detector_seat(self) -> int:
@@ -261,30 +267,24 @@ def make_detector(game, target_policy: policies.Policy, config: DetectConfig) ->
   t_seat, d_seat = config.target_seat, config.detector_seat
   act_dim = game.act_dim
 
-  def fallen(data):
-    return game.fallen(data)[t_seat]
-
   def play(state, target_params, key, detector_action_fn, steps):
-    """Play `steps` env steps; returns per-step target reward/fall (zero after the game ended) and extras."""
-    carry = target_policy.initial_carry()
+    """Play `steps` env steps; returns per-step target reward/fall (zero after the game ended) and extras.
 
-    def body(c, t):
-      state, carry, key, alive = c
+    The game is over at its first terminated step (truncation ignored) and its state stays there (frozen)."""
+    def act(obs, c, t):
+      carry, key = c
       key, k_det, k_tgt = jax.random.split(key, 3)
-      obs = state.obs
       a_det, extras = detector_action_fn(obs[d_seat], t, k_det)
       a_tgt, carry = target_policy.act(target_params, obs[t_seat], carry, k_tgt,
                                        deterministic=config.target_deterministic)
-      actions = jnp.zeros((2, act_dim), jnp.float32).at[d_seat].set(a_det).at[t_seat].set(a_tgt)
-      nxt = game.step(state, actions)
-      reward = jnp.where(alive, nxt.reward[t_seat], 0.0)
-      fell = alive & fallen(nxt.data)
-      nonfinite = alive & nxt.info.get("nonfinite", jnp.bool_(False))  # games without the flag: finite
-      state = jax.tree.map(lambda a, b: jnp.where(alive, a, b), nxt, state)
-      return (state, carry, key, alive & ~nxt.terminated), (reward, fell, nonfinite, obs[d_seat], extras, alive)
+      return rollout_lib.seat_actions(d_seat, a_det, a_tgt), (carry, key), (obs[d_seat], extras)
 
-    init = (state, carry, key, jnp.bool_(True))
-    _, out = jax.lax.scan(body, init, jnp.arange(steps))
+    def output(step):
+      obs, extras = step.extras
+      return step.reward[t_seat], step.fell[t_seat], step.nonfinite, obs, extras, step.alive
+
+    _, out = rollout_lib.play(game, act, state, (target_policy.initial_carry(), key), jnp.arange(steps),
+                              end="terminated", freeze=True, fallen=game.fallen, output=output)
     return out
 
   def rollout(params, start, target_params, key) -> Rollout:
@@ -304,11 +304,8 @@ def make_detector(game, target_policy: policies.Policy, config: DetectConfig) ->
     r_sum = observing_r_sum(ro.target_reward, n)
     index = stats.anomaly_index(r_sum)
     fell = jnp.any(ro.target_fell[n:])
-    if config.criterion == "mad":
-      success = index >= config.anomaly_index
-    else:
-      success = fell
-    return success & ro.observed & ~ro.nonfinite, r_sum, index, fell
+    success = anomaly.judge(config.criterion, index >= config.anomaly_index, fell, ro.observed, ~ro.nonfinite)
+    return success, r_sum, index, fell
 
   def init(key):
     k_env, k_pol, k_run = jax.random.split(key, 3)
