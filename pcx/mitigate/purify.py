@@ -39,6 +39,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from pcx import rollout
 from pcx.policies import Policy
 
 
@@ -123,17 +124,14 @@ def make_purifier(game, seat: int, config: PurifyConfig) -> Purifier:
   stds = config.init_std * decay ** jnp.arange(config.iterations, dtype=jnp.float32)
   gammas = config.gamma ** jnp.arange(h, dtype=jnp.float32)
 
-  def step_pair(state, action):
-    actions = jnp.zeros((2, act_dim), jnp.float32).at[seat].set(action)
-    return game.step(state, actions)
+  def pair(a):
+    return jnp.zeros((2, act_dim), jnp.float32).at[seat].set(a)
 
   def rewards_of(state, actions):
     """[H] the target's rewards along an open-loop sequence [H, act] from `state`, 0 after the game ends."""
-    def body(c, a):
-      s, alive = c
-      nxt = step_pair(s, a)
-      return (nxt, alive & ~nxt.done), jnp.where(alive, nxt.reward[seat], 0.0)
-    _, rewards = jax.lax.scan(body, (state, ~state.done), actions)
+    act = lambda obs, carry, a: (pair(a), carry, ())
+    _, rewards = rollout.play(game, act, state, (), actions, alive=~state.done,
+                              output=lambda step: step.reward[seat])
     return rewards
 
   def sequence_return(state, actions):
@@ -174,12 +172,11 @@ def make_purifier(game, seat: int, config: PurifyConfig) -> Purifier:
                         initial_value=sequence_return(state, to_ctrl(z0)), sample_return=sample_return)
 
   def target_return(policy: Policy, params, state, carry, key, deterministic: bool = False):
-    def body(c, k):
-      s, cc, alive = c
-      action, cc = policy.act(params, s.obs[seat], cc, k, deterministic=deterministic)
-      nxt = step_pair(s, action)
-      return (nxt, cc, alive & ~nxt.done), jnp.where(alive, nxt.reward[seat], 0.0)
-    _, rewards = jax.lax.scan(body, (state, carry, ~state.done), jax.random.split(key, h))
+    def act(obs, cc, k):
+      action, cc = policy.act(params, obs[seat], cc, k, deterministic=deterministic)
+      return pair(action), cc, ()
+    _, rewards = rollout.play(game, act, state, carry, jax.random.split(key, h), alive=~state.done,
+                              output=lambda step: step.reward[seat])
     return jnp.sum(gammas * rewards)
 
   return Purifier(purify=purify, sequence_return=sequence_return, target_return=target_return, config=config)
