@@ -85,12 +85,14 @@ def discounted_return(game, policy: Policy, params: Any, key: jax.Array, *, game
   pair = rollout.seat_pair(seat, rollout.policy_actor(policy, params, deterministic),
                            rollout.policy_actor(opp_policy, opp_params, deterministic))
   act = lambda obs, carry, x: pair(obs, carry, x[1])
-  fold = lambda total, step, x: total + gamma ** x[0].astype(jnp.float32) * step.reward[seat]
+  # (where after the product, as the sum was always written: the same rounding)
+  def fold(total, step, x):
+    return total + jnp.where(step.alive, gamma ** x[0].astype(jnp.float32) * step.reward[seat], 0.0)
 
   def one_game(k_reset, k_play):
     carry = (policy.initial_carry(), opp_policy.initial_carry())
-    final, _ = rollout.play(game, act, game.reset(k_reset), carry,
-                            (jnp.arange(steps), jax.random.split(k_play, steps)), fold=fold, acc=jnp.float32(0.0))
+    xs = (jnp.arange(steps), jax.random.split(k_play, steps))
+    final, _ = rollout.play(game, act, game.reset(k_reset), carry, xs, fold=fold, acc=jnp.float32(0.0))
     return final.acc
 
   return jax.vmap(one_game)(jax.random.split(k_reset, games), jax.random.split(k_play, games))
