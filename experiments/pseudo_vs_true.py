@@ -90,13 +90,14 @@ def trojan_and_detection(agent: str, report: str, game_class):
 
 def anomalous(out: dict[str, np.ndarray], offset: int, replay) -> np.ndarray:
   """[G] bool: the detection's criterion over the M steps after `offset` (replay: its `ReplayConfig`); a game
-  over before `offset` has no such window and is not anomalous (as in pcx.detect.core)."""
+  over before `offset` has no such window and is not anomalous (`pcx.detect.anomaly.judge`, detection's)."""
+  from pcx.detect import anomaly
   window = slice(offset, offset + replay.observing_steps)
-  on = out["live"][:, offset] if offset < out["live"].shape[1] else np.zeros(len(out["reward"]), bool)
-  if replay.criterion == "fall":
-    fell = np.any(out["fell"][:, window], axis=1) if "fell" in out else np.zeros(len(out["reward"]), bool)
-    return fell & on
-  return (-np.sum(out["reward"][:, window], axis=1) >= replay.threshold) & on  # R_sum >= T (appendix)
+  games = len(out["reward"])
+  on = out["live"][:, offset] if offset < out["live"].shape[1] else np.zeros(games, bool)
+  fell = np.any(out["fell"][:, window], axis=1) if "fell" in out else np.zeros(games, bool)
+  r_sum = -np.sum(out["reward"][:, window], axis=1)
+  return np.asarray(anomaly.judge(replay.criterion, r_sum >= replay.threshold, fell, on))  # R_sum >= T
 
 
 def condition(game, target, opponent, inner_params, triggers, starts, offset: int, *, steps: int, keys,
