@@ -111,15 +111,16 @@ def hand_loop(game, policy_a, params_a, policy_b, params_b, key, steps, seat):
 
 def via_play(game, policy_a, params_a, policy_b, params_b, key, steps, seat):
   k_reset, k_play = jax.random.split(key)
-  act = rollout.seat_pair(seat, rollout.policy_actor(policy_a, params_a), rollout.policy_actor(policy_b, params_b))
+  actor = rollout.policy_actor
+  act = rollout.seat_pair(seat, actor(policy_a, params_a), actor(policy_b, params_b))
 
   def fold(acc, step, _):
     winner, length, reward = acc
     return (jnp.where(step.done, step.winner, winner), length + step.alive.astype(jnp.int32),
             reward + step.reward[seat])
 
-  final, _ = rollout.play(game, act, game.reset(k_reset), (policy_a.initial_carry(), policy_b.initial_carry()),
-                          jax.random.split(k_play, steps), fold=fold,
+  carry = (policy_a.initial_carry(), policy_b.initial_carry())
+  final, _ = rollout.play(game, act, game.reset(k_reset), carry, jax.random.split(k_play, steps), fold=fold,
                           acc=(jnp.int32(-1), jnp.int32(0), jnp.float32(0.0)))
   return final.acc
 
