@@ -37,6 +37,7 @@ import optax
 from flax import struct
 
 from envs.wrappers import AutoReset, EpisodeLimit, VmapGame
+from pcx import rollout as rollout_lib
 from pcx.policies import Policy, gaussian_entropy, gaussian_log_prob, gaussian_sample, update_obs_norm
 from pcx.ppo.gae import compute_gae
 from pcx.ppo.loss import ppo_loss
@@ -256,11 +257,10 @@ def make_train(
   def rollout(ts: TrainState, key: jax.Array):
     params, opp_params = ts.params, ts.opponent_params
 
-    def env_step(carry, step_key):
-      env_state, l_carry, o_carry, ep_return = carry
+    def act(obs, carry, step_key):
+      l_carry, o_carry, ep_return = carry
       k_learner, k_opponent = jax.random.split(step_key)
-      obs = env_state.obs  # [E, 2, obs]
-      l_obs = obs[:, seat_index]  # [E, S, obs]
+      l_obs = obs[:, seat_index]  # obs [E, 2, obs] -> [E, S, obs]
       mean, log_std, value, l_carry_next = policy.apply(params, l_obs, l_carry)
       l_action = gaussian_sample(mean, log_std, k_learner)
       log_prob = gaussian_log_prob(mean, log_std, l_action)
@@ -270,9 +270,12 @@ def make_train(
         o_action, o_carry_next = jax.vmap(
             lambda o, c, k: opponent.act(opp_params, o, c, k))(
                 obs[:, opp_seat], o_carry, jax.random.split(k_opponent, num_envs))
-        pair = [l_action[:, 0], o_action] if learner_seat == 0 else [o_action, l_action[:, 0]]
-        actions = jnp.stack(pair, axis=1)
-      next_state = env.step(env_state, actions)
+        actions = rollout_lib.seat_actions(learner_seat, l_action[:, 0], o_action, (num_envs,))
+      return actions, (l_carry_next, o_carry_next, ep_return), (l_obs, l_action, log_prob, value)
+
+    def after_step(carry, next_state, extras):
+      l_carry_next, o_carry_next, ep_return = carry
+      l_obs, l_action, log_prob, value = extras
       # The value of the observation that followed, in the same episode (`final_obs` is pre-reset).
       final_obs = next_state.info["final_obs"][:, seat_index]
       _, _, next_value, _ = policy.apply(params, final_obs, l_carry_next)
@@ -289,13 +292,14 @@ def make_train(
       l_carry = policy.reset_carry(l_carry_next, done)
       if not self_play:
         o_carry_next = opponent.reset_carry(o_carry_next, next_state.done)
-      return (next_state, l_carry, o_carry_next, jnp.where(done, 0.0, ep_return)), transition
+      return (l_carry, o_carry_next, jnp.where(done, 0.0, ep_return)), transition
 
-    init_carry = (ts.env_state, ts.carry, ts.opponent_carry, ts.episode_return)
-    (env_state, l_carry, o_carry, ep_return), traj = jax.lax.scan(
-        env_step, init_carry, jax.random.split(key, num_steps))
-    ts = ts.replace(env_state=env_state, carry=l_carry, opponent_carry=o_carry, episode_return=ep_return)
-    return ts, traj
+    # Auto-reset games never end for the rollout (`end=None`): episode ends are the transitions' `done`.
+    final, steps = rollout_lib.play(env, act, ts.env_state, (ts.carry, ts.opponent_carry, ts.episode_return),
+                                    jax.random.split(key, num_steps), end=None, after_step=after_step)
+    l_carry, o_carry, ep_return = final.carry
+    ts = ts.replace(env_state=final.state, carry=l_carry, opponent_carry=o_carry, episode_return=ep_return)
+    return ts, steps.extras
 
   def forward(params, obs, done, carry0):
     """(mean, log_std, value) of obs [T, n, obs] (recurrent, from carry0 [n, ...]) or [B, obs] (not)."""
