@@ -164,3 +164,19 @@ def test_equals_a_hand_written_loop_and_batches_as_vmap(seat):
   each = jax.jit(jax.vmap(one))(jnp.arange(16))
   np.testing.assert_allclose(np.asarray(batch.reward), np.swapaxes(np.asarray(each.reward), 0, 1), atol=1e-6)
   np.testing.assert_array_equal(np.asarray(batch.done), np.swapaxes(np.asarray(each.done), 0, 1))
+
+
+def test_two_plays_continue_as_one_and_output_picks_what_is_stacked():
+  act = rollout.seat_pair(1, toward_target(1.0), toward_target(-0.5))
+  state = GAME.reset(jax.random.PRNGKey(7))
+  keys = jax.random.split(jax.random.PRNGKey(8), STEPS)
+  whole_final, whole = rollout.play(GAME, act, state, (0, 0), keys, freeze=True)
+  first, head = rollout.play(GAME, act, state, (0, 0), keys[:13], freeze=True)
+  second, tail = rollout.play(GAME, act, first.state, first.carry, keys[13:], alive=first.alive, freeze=True)
+  for name in ("reward", "alive", "done", "winner"):
+    np.testing.assert_array_equal(np.concatenate([getattr(head, name), getattr(tail, name)]),
+                                  np.asarray(getattr(whole, name)))
+  assert second.carry == whole_final.carry == (STEPS, STEPS)
+  assert np.any(np.asarray(whole.done))  # the game ends: the alive flag carried over matters
+  _, seat1 = rollout.play(GAME, act, state, (0, 0), keys, freeze=True, output=lambda step: step.reward[1])
+  np.testing.assert_array_equal(np.asarray(seat1), np.asarray(whole.reward)[:, 1])
