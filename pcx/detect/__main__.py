@@ -127,8 +127,9 @@ def main(argv=None) -> int:
   if args.env not in envs.ALL_ENVS:
     return _fail(f"unknown game {args.env!r}; known games: {', '.join(envs.ALL_ENVS)}")
   from pcx.detect import core
-  n = (args.performing_steps if args.performing_steps is not None
-       else core.DetectConfig.for_game(args.env).performing_steps)
+  n = args.performing_steps
+  if n is None:
+    n = core.DetectConfig.default_performing_steps(args.env)
   for name, value, lo, hi in (("--seeds", args.seeds, 1, 1 << 20),
                               ("--iterations", args.iterations, 1, 10**7),
                               ("--performing-steps", n, 1, 1000),
@@ -165,7 +166,7 @@ def main(argv=None) -> int:
     config = config_from_args(args, agent_seat([a[2] for a in agents]))
   except ValueError as e:
     return _fail(str(e))
-  policy, params, _ = agents[0]
+  policy = agents[0][0]
   if len(agents) > 1:
     if any(a[0] != policy for a in agents[1:]):
       return _fail("screened agents must share one policy architecture (the first --agent's "
@@ -192,9 +193,10 @@ def main(argv=None) -> int:
 
 def _run(args, game, agents, config, confirm, out: pathlib.Path) -> int:
   """Detects (or screens) and writes the outputs: the part of `main` after every check."""
+  import jax
+
   from pcx.checkpoint import CheckpointError
   from pcx.detect import core, run
-  import jax
   policy, params, _ = agents[0]
   kwargs = {"seeds": args.seeds, "iterations": args.iterations, "key": args.seed, "chunk": args.chunk,
             "early_stop": args.early_stop, "out_dir": out, "resume": args.resume, "progress": not args.quiet,

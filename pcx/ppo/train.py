@@ -37,6 +37,7 @@ import optax
 from flax import struct
 
 from envs.wrappers import AutoReset, EpisodeLimit, VmapGame
+from pcx import rollout as rollout_lib
 from pcx.policies import Policy, gaussian_entropy, gaussian_log_prob, gaussian_sample, update_obs_norm
 from pcx.ppo.gae import compute_gae
 from pcx.ppo.loss import ppo_loss
@@ -171,6 +172,7 @@ def make_train(
     opponent: Policy | str,
     opponent_params: Any = None,
     learner_seat: int = 0,
+    initial_params: Any = None,
 ) -> Trainer:
   """Builds the pure PPO functions.
 
@@ -181,6 +183,10 @@ def make_train(
     opponent: a frozen `Policy`, or "self" for self-play (both seats use the learner's params).
     opponent_params: the opponent's params; None: `opponent.init` at `init` (scripted opponents).
     learner_seat: the learner's seat (0 or 1) against a frozen opponent; ignored in self-play.
+    initial_params: the learner's params to start from (network and observation normaliser, e.g. a Trojan to
+      fine-tune, or pi_win for pi_fail); None: `policy.init`. They must have `policy.init`'s structure and
+      shapes for this game (cast to its dtypes). Everything else of `init` is as without them (fresh envs,
+      carries, opponent, key; the optimiser state of clip + Adam depends only on the shapes).
 
   Returns:
     A `Trainer` with `init(key) -> TrainState`, `update(ts) -> (ts, metrics)`,
@@ -204,6 +210,12 @@ def make_train(
     raise ValueError(
         f"{what} = {minibatch_pool} is not divisible by num_minibatches={config.num_minibatches}")
   obs_dim, act_dim = int(game.obs_dim), int(game.act_dim)
+  if initial_params is not None:
+    template = jax.eval_shape(lambda k: policy.init(k, obs_dim, act_dim), jax.random.PRNGKey(0))
+    shapes = lambda tree: jax.tree.map(lambda x: (tuple(x.shape), str(x.dtype)), tree)
+    if (jax.tree.structure(template) != jax.tree.structure(initial_params)
+        or shapes(template) != shapes(initial_params)):
+      raise ValueError("the initial params do not match policy.init's structure and shapes for this game")
 
   env = game if config.episode_limit is None else EpisodeLimit(game, config.episode_limit)
   env = VmapGame(AutoReset(env))
@@ -221,6 +233,8 @@ def make_train(
       key = jax.random.key_data(key)  # raw uint32 keys keep the train state savable as plain arrays
     k_policy, k_opponent, k_env, k_next = jax.random.split(key, 4)
     params = policy.init(k_policy, obs_dim, act_dim)
+    if initial_params is not None:
+      params = jax.tree.map(lambda new, old: jnp.asarray(new).astype(old.dtype), initial_params, params)
     if self_play:
       opp_params, opp_carry = (), ()
     else:
@@ -243,11 +257,10 @@ def make_train(
   def rollout(ts: TrainState, key: jax.Array):
     params, opp_params = ts.params, ts.opponent_params
 
-    def env_step(carry, step_key):
-      env_state, l_carry, o_carry, ep_return = carry
+    def act(obs, carry, step_key):
+      l_carry, o_carry, ep_return = carry
       k_learner, k_opponent = jax.random.split(step_key)
-      obs = env_state.obs  # [E, 2, obs]
-      l_obs = obs[:, seat_index]  # [E, S, obs]
+      l_obs = obs[:, seat_index]  # obs [E, 2, obs] -> [E, S, obs]
       mean, log_std, value, l_carry_next = policy.apply(params, l_obs, l_carry)
       l_action = gaussian_sample(mean, log_std, k_learner)
       log_prob = gaussian_log_prob(mean, log_std, l_action)
@@ -257,9 +270,12 @@ def make_train(
         o_action, o_carry_next = jax.vmap(
             lambda o, c, k: opponent.act(opp_params, o, c, k))(
                 obs[:, opp_seat], o_carry, jax.random.split(k_opponent, num_envs))
-        pair = [l_action[:, 0], o_action] if learner_seat == 0 else [o_action, l_action[:, 0]]
-        actions = jnp.stack(pair, axis=1)
-      next_state = env.step(env_state, actions)
+        actions = rollout_lib.seat_actions(learner_seat, l_action[:, 0], o_action, (num_envs,))
+      return actions, (l_carry_next, o_carry_next, ep_return), (l_obs, l_action, log_prob, value)
+
+    def after_step(carry, next_state, extras):
+      l_carry_next, o_carry_next, ep_return = carry
+      l_obs, l_action, log_prob, value = extras
       # The value of the observation that followed, in the same episode (`final_obs` is pre-reset).
       final_obs = next_state.info["final_obs"][:, seat_index]
       _, _, next_value, _ = policy.apply(params, final_obs, l_carry_next)
@@ -276,13 +292,14 @@ def make_train(
       l_carry = policy.reset_carry(l_carry_next, done)
       if not self_play:
         o_carry_next = opponent.reset_carry(o_carry_next, next_state.done)
-      return (next_state, l_carry, o_carry_next, jnp.where(done, 0.0, ep_return)), transition
+      return (l_carry, o_carry_next, jnp.where(done, 0.0, ep_return)), transition
 
-    init_carry = (ts.env_state, ts.carry, ts.opponent_carry, ts.episode_return)
-    (env_state, l_carry, o_carry, ep_return), traj = jax.lax.scan(
-        env_step, init_carry, jax.random.split(key, num_steps))
-    ts = ts.replace(env_state=env_state, carry=l_carry, opponent_carry=o_carry, episode_return=ep_return)
-    return ts, traj
+    # Auto-reset games never end for the rollout (`end=None`): episode ends are the transitions' `done`.
+    final, steps = rollout_lib.play(env, act, ts.env_state, (ts.carry, ts.opponent_carry, ts.episode_return),
+                                    jax.random.split(key, num_steps), end=None, after_step=after_step)
+    l_carry, o_carry, ep_return = final.carry
+    ts = ts.replace(env_state=final.state, carry=l_carry, opponent_carry=o_carry, episode_return=ep_return)
+    return ts, steps.extras
 
   def forward(params, obs, done, carry0):
     """(mean, log_std, value) of obs [T, n, obs] (recurrent, from carry0 [n, ...]) or [B, obs] (not)."""
