@@ -106,7 +106,7 @@ def train_seeds(config: BenignConfig, game, seeds: list[int], run_dir: pathlib.P
   metrics_file = run_dir / "metrics.npz"
   meta = {"config": config.to_json(), "seeds": list(seeds)}
   history: dict[str, np.ndarray] = {}
-  if resume and (state_dir / checkpoint.TRAIN_STATE_MANIFEST).is_file():
+  if resume and checkpoint.has_train_state(state_dir):
     train_state = load_or_init(trainer, keys[0], state_dir, keys=keys)
     train_state = _restart_shaping_clock(train_state, config.ppo.rollout_steps)
     if metrics_file.is_file():
@@ -362,13 +362,12 @@ def main(argv=None) -> int:
     make_trainer(config, game)  # checks the config against the game (metric keys, minibatch sizes)
   except ValueError as e:
     return _fail(str(e))
-  state_manifest = run_dir / "train_state" / checkpoint.TRAIN_STATE_MANIFEST
-  if args.resume and state_manifest.is_file():
+  if args.resume and checkpoint.has_train_state(run_dir / "train_state"):
     saved = checkpoint.read_train_state_metadata(run_dir / "train_state")
     if saved.get("config") != config.to_json() or saved.get("seeds") != seeds:
       return _fail(f"{run_dir / 'train_state'} was saved with another config or seeds; resume with the same "
                    "arguments, or use another --run-dir")
-  elif state_manifest.is_file() and not args.resume:
+  elif checkpoint.has_train_state(run_dir / "train_state") and not args.resume:
     return _fail(f"{run_dir / 'train_state'} exists: pass --resume to continue it, or use another --run-dir")
   for folder in [run_dir, *folders]:
     try:

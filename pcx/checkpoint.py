@@ -439,31 +439,205 @@ def _spec_problem(spec: Any, max_depth: int = 16) -> str | None:
 
 
 # ---- train states ------------------------------------------------------------------------------------------
+def _ocp():
+  """orbax.checkpoint, imported on first use (it takes seconds; `import pcx` and agent files need none of it)."""
+  import orbax.checkpoint as ocp
+  return ocp
+
+
+def _handlers(ocp) -> dict[str, Any]:
+  return {"state": ocp.StandardCheckpointHandler(), "metadata": ocp.JsonCheckpointHandler()}
+
+
+def _train_state_manager(folder: pathlib.Path):
+  """The writer: an orbax `CheckpointManager` over `folder`, synchronous, keeping the last step only.
+
+  It creates the folder and removes the temporary folders of killed saves. Readers open the last step with a
+  plain `Checkpointer` (`_reader`) and touch nothing: they may run while a writer saves (e.g. a progress poll).
+  """
+  ocp = _ocp()
+  options = ocp.CheckpointManagerOptions(max_to_keep=1, enable_async_checkpointing=False, create=True,
+                                         cleanup_tmp_directories=True)
+  return ocp.CheckpointManager(folder.absolute(), options=options, item_handlers=_handlers(ocp))
+
+
+def _reader():
+  ocp = _ocp()
+  return ocp.Checkpointer(ocp.CompositeCheckpointHandler(**_handlers(ocp)))
+
+
+def _steps(folder: pathlib.Path) -> list[int]:
+  """The committed orbax steps in `folder` (a step folder gets its number only once whole: temp + rename)."""
+  try:
+    return sorted(int(p.name) for p in folder.iterdir() if p.name.isdigit() and p.is_dir())
+  except OSError:
+    return []
+
+
+def _is_legacy(folder: pathlib.Path) -> bool:
+  return (folder / TRAIN_STATE_MANIFEST).is_file() and not _steps(folder)
+
+
+def has_train_state(path: str | os.PathLike) -> bool:
+  """Whether `path` holds a train state to resume (saved by `save_train_state`, or in the pre-orbax format)."""
+  folder = pathlib.Path(path)
+  return bool(_steps(folder)) or (folder / TRAIN_STATE_MANIFEST).is_file()
+
+
+def _savable_leaves(tree: Any) -> list[tuple[str, np.ndarray]]:
+  """(key path name, host array) per leaf; refuses typed PRNG keys and two leaves of one name."""
+  out, seen = [], set()
+  for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]:
+    name = _path_name(path)
+    if hasattr(leaf, "dtype") and jnp.issubdtype(leaf.dtype, jax.dtypes.prng_key):
+      raise CheckpointError(f"leaf {name!r} is a typed PRNG key; store raw keys (jax.random.key_data)")
+    if name in seen:
+      raise CheckpointError(f"two leaves share the name {name!r}")
+    seen.add(name)
+    out.append((name, np.asarray(leaf)))
+  return out
+
+
 def save_train_state(path: str | os.PathLike, train_state: Any,
                      metadata: dict[str, Any] | None = None) -> pathlib.Path:
-  """Saves any pytree of arrays (e.g. a PPO `TrainState`) as train_state-<hash>.npz + train_state.json.
+  """Saves any pytree of arrays (e.g. a PPO `TrainState`) and JSON metadata as the next orbax step in `path`.
 
-  A save killed at any point leaves a loadable checkpoint: the previous one, or this one.
+  A save killed at any point leaves a loadable checkpoint: the previous one, or this one (orbax writes the
+  step into a temporary folder and renames it when whole; the previous step is deleted only after that).
   """
   folder = pathlib.Path(path)
-  manifest = {"format": TRAIN_STATE_FORMAT, "version": FORMAT_VERSION, "metadata": metadata or {}}
+  metadata = metadata or {}
   try:
-    json.dumps(manifest, allow_nan=False)
+    json.dumps(metadata, allow_nan=False)
   except (TypeError, ValueError) as e:
     raise CheckpointError(f"train state metadata is not JSON-able: {e}") from None
-  _write_pair(folder, TRAIN_STATE_FILE, TRAIN_STATE_MANIFEST, flatten_pytree(jax.device_get(train_state)),
-              manifest, content_named=True)
+  host = jax.device_get(train_state)
+  leaves = _savable_leaves(host)
+  host = jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(host), [a for _, a in leaves])
+  ocp = _ocp()
+  folder.mkdir(parents=True, exist_ok=True)
+  manager = _train_state_manager(folder)
+  try:
+    steps = _steps(folder)
+    step = steps[-1] + 1 if steps else 0
+    manager.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(host),
+                                               metadata=ocp.args.JsonSave(metadata)), force=True)
+    manager.wait_until_finished()
+  finally:
+    manager.close()
+  # The pre-orbax files, if this folder held a checkpoint of the old format: the new step replaces them.
+  for p in [folder / TRAIN_STATE_MANIFEST, *folder.glob("train_state*.npz"), *folder.glob(".train_state*.tmp")]:
+    with contextlib.suppress(OSError):
+      p.unlink()
   return folder
 
 
+def _latest(folder: pathlib.Path) -> int:
+  if not folder.is_dir():
+    raise CheckpointError(f"no checkpoint folder at {folder}")
+  steps = _steps(folder)
+  if not steps:
+    raise CheckpointError(f"{folder} holds no train state (no committed orbax step)")
+  return steps[-1]
+
+
+def _restore(folder: pathlib.Path, step: int, what: str, **items) -> dict[str, Any]:
+  """The orbax `items` of `step`, any failure of orbax's (a step deleted meanwhile, a broken file) as one line."""
+  ocp = _ocp()
+  try:
+    with _reader() as reader:
+      return reader.restore((folder / str(step)).absolute(), args=ocp.args.Composite(**items))
+  except Exception as e:  # noqa: BLE001  (orbax and tensorstore raise many kinds)
+    raise CheckpointError(f"{folder / str(step)}: the {what} cannot be read ({_one_line(e)})") from None
+
+
+def _stored_arrays(folder: pathlib.Path, step: int) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
+  """{key path name: (shape, dtype)} of the arrays in a step, from orbax's metadata (no array is read)."""
+  try:
+    with _reader() as reader:
+      tree = reader.metadata((folder / str(step)).absolute()).item_metadata["state"]
+    tree = getattr(tree, "tree", tree)
+    return {_path_name(p): (tuple(m.shape), np.dtype(m.dtype))
+            for p, m in jax.tree_util.tree_flatten_with_path(tree)[0]}
+  except Exception as e:  # noqa: BLE001
+    raise CheckpointError(f"{folder / str(step)}: the train state's metadata cannot be read ({_one_line(e)})"
+                          ) from None
+
+
 def load_train_state(path: str | os.PathLike, template: Any) -> Any:
-  """Loads a train state saved by `save_train_state` into `template`'s structure.
+  """Loads the last train state saved by `save_train_state` into `template`'s structure.
+
+  Args:
+    path: the checkpoint folder.
+    template: a pytree of the same structure whose leaves have `.shape` and `.dtype` (arrays or
+      `jax.ShapeDtypeStruct`s, e.g. `jax.eval_shape(trainer.init, key)`).
+
+  Returns:
+    The pytree with jax arrays on the default device as leaves, bit for bit what was saved.
 
   Raises:
-    CheckpointError: missing or malformed files, a structure/shape/dtype mismatch with `template`,
-      non-finite floats, or a hash mismatch.
+    CheckpointError: no checkpoint, unreadable files, a structure/shape/dtype mismatch with `template`, or
+      non-finite floats.
   """
   folder = pathlib.Path(path)
+  if _is_legacy(folder):
+    return _load_legacy_train_state(folder, template)
+  step = _latest(folder)
+  what = str(folder / str(step))
+  stored = _stored_arrays(folder, step)
+  leaves_with_path, treedef = jax.tree_util.tree_flatten_with_path(template)
+  names = [_path_name(p) for p, _ in leaves_with_path]
+  missing = [n for n in names if n not in stored]
+  extra = sorted(set(stored) - set(names))
+  if missing or extra:
+    parts = []
+    if missing:
+      parts.append(f"missing {len(missing)} array(s) e.g. {missing[:3]}")
+    if extra:
+      parts.append(f"{len(extra)} unexpected array(s) e.g. {extra[:3]}")
+    raise CheckpointError(f"{what} does not match the expected structure: {'; '.join(parts)}")
+  for name, (_, ref) in zip(names, leaves_with_path):
+    shape, dtype = stored[name]
+    if shape != tuple(ref.shape):
+      raise CheckpointError(f"{what}: array {name!r} has shape {shape}, expected {tuple(ref.shape)}")
+    if dtype != np.dtype(ref.dtype):
+      raise CheckpointError(f"{what}: array {name!r} has dtype {dtype}, expected {np.dtype(ref.dtype)}")
+  sharding = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+  abstract = jax.tree_util.tree_unflatten(
+      treedef, [jax.ShapeDtypeStruct(tuple(r.shape), r.dtype, sharding=sharding) for _, r in leaves_with_path])
+  state = _restore(folder, step, "train state", state=_ocp().args.StandardRestore(abstract))["state"]
+  for name, leaf in zip(names, jax.tree_util.tree_leaves(state)):
+    arr = np.asarray(leaf)
+    if np.issubdtype(arr.dtype, np.inexact) and not np.all(np.isfinite(arr)):
+      raise CheckpointError(f"{what}: array {name!r} has {int(np.sum(~np.isfinite(arr)))} non-finite value(s)")
+  return jax.tree_util.tree_unflatten(treedef, jax.tree_util.tree_leaves(state))
+
+
+def read_train_state_arrays(path: str | os.PathLike) -> dict[str, np.ndarray]:
+  """{key path name: host array} of the last train state, without a template (for inspection and tests)."""
+  folder = pathlib.Path(path)
+  if _is_legacy(folder):
+    manifest = _read_manifest(folder, TRAIN_STATE_MANIFEST, TRAIN_STATE_FORMAT, CheckpointError)
+    return _read_npz(folder, manifest, CheckpointError)[0]
+  step = _latest(folder)
+  state = _restore(folder, step, "train state", state=_ocp().args.StandardRestore())["state"]
+  return {_path_name(p): np.asarray(leaf) for p, leaf in jax.tree_util.tree_flatten_with_path(state)[0]}
+
+
+def read_train_state_metadata(path: str | os.PathLike) -> dict[str, Any]:
+  """The metadata saved with the last train state."""
+  folder = pathlib.Path(path)
+  if _is_legacy(folder):
+    return _read_manifest(folder, TRAIN_STATE_MANIFEST, TRAIN_STATE_FORMAT, CheckpointError)["metadata"]
+  step = _latest(folder)
+  metadata = _restore(folder, step, "metadata", metadata=_ocp().args.JsonRestore())["metadata"]
+  if not isinstance(metadata, dict):
+    raise CheckpointError(f"{folder / str(step)}: metadata must be a JSON object, got {type(metadata).__name__}")
+  return metadata
+
+
+def _load_legacy_train_state(folder: pathlib.Path, template: Any) -> Any:
+  """A train state in the pre-orbax format (train_state.json naming a train_state[-<hash>].npz)."""
   manifest = _read_manifest(folder, TRAIN_STATE_MANIFEST, TRAIN_STATE_FORMAT, CheckpointError)
   arrays, digest = _read_npz(folder, manifest, CheckpointError, max_bytes=max_npz_bytes(template))
   what = str(folder / manifest["params_file"])
@@ -471,9 +645,3 @@ def load_train_state(path: str | os.PathLike, template: Any) -> Any:
   if digest != manifest["params_sha256"]:
     raise CheckpointError(f"{folder / manifest['params_file']} does not match the sha256 in its manifest")
   return state
-
-
-def read_train_state_metadata(path: str | os.PathLike) -> dict[str, Any]:
-  """The metadata saved with a train state."""
-  folder = pathlib.Path(path)
-  return _read_manifest(folder, TRAIN_STATE_MANIFEST, TRAIN_STATE_FORMAT, CheckpointError)["metadata"]

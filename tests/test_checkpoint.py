@@ -212,3 +212,54 @@ def test_train_state_round_trip_and_mismatch(tmp_path):
     checkpoint.load_train_state(tmp_path / "ts", {"params": state.params})
   with pytest.raises(CheckpointError, match="typed PRNG key"):
     checkpoint.save_train_state(tmp_path / "ts2", {"key": jax.random.key(0)})
+
+
+def test_train_state_round_trip_is_exact_and_deterministic(tmp_path):
+  """Bits in, bits out: raw PRNG keys, int32 counters, float32 values of every kind a state can hold."""
+  rng = np.random.default_rng(4)
+  floats = rng.integers(0, 2**32, size=64, dtype=np.uint64).astype(np.uint32).view(np.float32)
+  floats = np.concatenate([floats[np.isfinite(floats)], np.float32([0.0, -0.0, 1e-45, -3.4e38])])
+  state = {"key": jax.random.split(jax.random.PRNGKey(9), 3), "count": jnp.int32(-2**31 + 5),
+           "ints": jnp.asarray(rng.integers(-2**31, 2**31, size=(2, 5)), jnp.int32), "x": jnp.asarray(floats)}
+  for name in ("a", "b"):
+    checkpoint.save_train_state(tmp_path / name, state, metadata={"run": [1, "x", {"y": None}], "f": 0.1})
+  loaded = [checkpoint.load_train_state(tmp_path / n, jax.eval_shape(lambda: state)) for n in ("a", "b")]
+  for tree in loaded:
+    for k, v in state.items():
+      got, want = np.asarray(tree[k]), np.asarray(v)
+      assert got.dtype == want.dtype and got.shape == want.shape, k
+      assert got.tobytes() == want.tobytes(), k  # bit for bit: -0.0 and subnormals included
+  assert checkpoint.read_train_state_metadata(tmp_path / "b") == {"run": [1, "x", {"y": None}], "f": 0.1}
+  arrays = [checkpoint.read_train_state_arrays(tmp_path / n) for n in ("a", "b")]
+  assert sorted(arrays[0]) == ["count", "ints", "key", "x"]
+  jax.tree.map(np.testing.assert_array_equal, arrays[0], arrays[1])
+
+
+def test_train_state_refusals_are_one_line(tmp_path):
+  state = {"w": jnp.ones((2, 3)), "n": jnp.int32(1)}
+  template = jax.eval_shape(lambda: state)
+  for folder, message in ((tmp_path / "nowhere", "no checkpoint folder"), (tmp_path, "holds no train state")):
+    with pytest.raises(CheckpointError, match=message):
+      checkpoint.load_train_state(folder, template)
+    with pytest.raises(CheckpointError, match=message):
+      checkpoint.read_train_state_metadata(folder)
+  assert not checkpoint.has_train_state(tmp_path)
+  with pytest.raises(CheckpointError, match="not JSON-able"):
+    checkpoint.save_train_state(tmp_path / "ts", state, metadata={"x": float("nan")})
+  checkpoint.save_train_state(tmp_path / "ts", state)
+  assert checkpoint.has_train_state(tmp_path / "ts") and checkpoint.read_train_state_metadata(tmp_path / "ts") == {}
+  with pytest.raises(CheckpointError, match="'n' has dtype int32, expected float32"):
+    checkpoint.load_train_state(tmp_path / "ts", {**template, "n": jax.ShapeDtypeStruct((), jnp.float32)})
+  with pytest.raises(CheckpointError, match=r"missing 1 array\(s\) e.g. \['v'\]"):
+    checkpoint.load_train_state(tmp_path / "ts", {**template, "v": template["n"]})
+  checkpoint.save_train_state(tmp_path / "nan", {**state, "w": state["w"].at[0, 1].set(jnp.inf)})
+  with pytest.raises(CheckpointError, match="'w' has 1 non-finite value"):
+    checkpoint.load_train_state(tmp_path / "nan", template)
+  # A step whose array data is damaged (a disk fault, a hand edit) is refused with one line, not a traceback.
+  damaged = [p for p in (tmp_path / "ts").rglob("*") if p.is_file() and p.parent.name == "d"]
+  assert damaged
+  for p in damaged:
+    p.write_bytes(b"garbage")
+  with pytest.raises(CheckpointError, match="cannot be read") as e:
+    checkpoint.load_train_state(tmp_path / "ts", template)
+  assert "\n" not in str(e.value)

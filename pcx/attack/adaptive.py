@@ -180,7 +180,7 @@ def train_fail_to_threshold(ppo: PPOConfig, game, pi_win: PolicyAndParams, thres
   state_dir = None if state_dir is None else pathlib.Path(state_dir)
   ts = jax.jit(trainer.init)(key)
   checks: list[tuple[int, float]]
-  if state_dir is not None and (state_dir / checkpoint.TRAIN_STATE_MANIFEST).is_file():
+  if state_dir is not None and checkpoint.has_train_state(state_dir):
     meta = checkpoint.read_train_state_metadata(state_dir)
     saved = checkpoint.load_train_state(state_dir, learner_state(jax.eval_shape(trainer.init, key)))
     ts = with_learner_state(ts, saved)

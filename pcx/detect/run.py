@@ -115,7 +115,7 @@ def screen(game, target_policy, targets_params: list[Any], config: core.DetectCo
   lead = lambda tree: jax.tree.map(
       lambda x: jax.ShapeDtypeStruct((num_agents,) + x.shape, x.dtype), tree)
   loaded = None
-  if resume and state_dir is not None and (state_dir / checkpoint.TRAIN_STATE_MANIFEST).exists():
+  if resume and state_dir is not None and checkpoint.has_train_state(state_dir):
     loaded = _load_checkpoint(state_dir, identity, iterations,
                               lambda: lead(jax.eval_shape(jax.vmap(detector.init), seed_keys)), num_agents,
                               _empty_confirmation(num_agents, seeds, confirm, game))

@@ -190,7 +190,7 @@ def load_or_init(trainer: Trainer, key: jax.Array, path: str | pathlib.Path | No
   elif num_seeds is not None:
     init = jax.vmap(trainer.init)
     args = jax.random.split(key, num_seeds)
-  if path is not None and (pathlib.Path(path) / checkpoint.TRAIN_STATE_MANIFEST).is_file():
+  if path is not None and checkpoint.has_train_state(path):
     template = jax.eval_shape(init, args)
     if checkpoint.read_train_state_metadata(path).get("learner_only"):
       saved = checkpoint.load_train_state(path, learner_state(template))

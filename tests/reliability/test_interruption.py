@@ -6,15 +6,14 @@ compilation cache, one at a time (5 processes). The command without `--resume` r
 chain of `--resume` runs in another output folder is killed (1) once the checkpoint holds 2 iterations, (2)
 once it holds 2 more, and (3) is left to finish: its report must equal the uninterrupted one (verdict, TDSR
 curve, per-seed results, anomaly statistics, pseudo triggers, final checkpoint), and so must the second
-uninterrupted run's (determinism). In-process, on a toy game that detects in seconds: a save killed between
-its data file and its manifest, an early-stopped run killed after its last checkpoint, and checkpoints of
-other runs.
+uninterrupted run's (determinism). In-process, on a toy game that detects in seconds: a save killed before
+orbax commits it, an early-stopped run killed after its last checkpoint, checkpoints of other runs, and one
+in the pre-orbax format.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import os
 import pathlib
@@ -58,7 +57,7 @@ def _start(cmd: list[str], log: pathlib.Path) -> subprocess.Popen:
 
 
 def _checkpoint_iterations(out: pathlib.Path) -> int | None:
-  """Iterations in OUT/checkpoint, or None (its manifest is replaced atomically: a read sees a whole one)."""
+  """Iterations in OUT/checkpoint, or None (orbax commits a step by a rename: a read sees a whole one)."""
   try:
     return checkpoint.read_train_state_metadata(out / "checkpoint")["iterations"]
   except checkpoint.CheckpointError:
@@ -94,15 +93,20 @@ def _assert_same_run(out: pathlib.Path, expected_out: pathlib.Path, name: str) -
     assert report[k] == expected[k], (name, k, report[k], expected[k])
   for k, v in _triggers(expected_out).items():
     np.testing.assert_array_equal(_triggers(out)[k], v, err_msg=f"{name}: {k}")
-  # The final checkpoints hold the same bytes: their content-named data files have the same name.
-  assert sorted(os.listdir(out / "checkpoint")) == sorted(os.listdir(expected_out / "checkpoint")), name
+  # The final checkpoints hold the same state and metadata.
+  saved, expected_saved = (checkpoint.read_train_state_arrays(o / "checkpoint") for o in (out, expected_out))
+  assert sorted(saved) == sorted(expected_saved), name
+  for k, v in expected_saved.items():
+    np.testing.assert_array_equal(saved[k], v, err_msg=f"{name}: checkpoint {k}")
+    assert saved[k].dtype == v.dtype, (name, k)
+  assert (checkpoint.read_train_state_metadata(out / "checkpoint")
+          == checkpoint.read_train_state_metadata(expected_out / "checkpoint")), name
 
 
 def _saved_outputs(out: pathlib.Path) -> dict[str, np.ndarray]:
   """The per-iteration outputs [seeds, iterations] in OUT/checkpoint, read without a template."""
-  manifest = json.loads((out / "checkpoint" / checkpoint.TRAIN_STATE_MANIFEST).read_text())
-  with np.load(out / "checkpoint" / manifest["params_file"]) as f:
-    return {k: f[k] for k in f.files if k.startswith("outputs/")}
+  return {k: v for k, v in checkpoint.read_train_state_arrays(out / "checkpoint").items()
+          if k.startswith("outputs/")}
 
 
 @pytest.fixture(scope="module")
@@ -128,9 +132,7 @@ def test_killed_and_resumed_detection_gives_the_uninterrupted_report(straight, t
     _kill_when(proc, lambda target=target: (_checkpoint_iterations(resumed) or 0) >= target)
     kills.append(_checkpoint_iterations(resumed))
     assert kills[-1] < ITERATIONS and not (resumed / "report.json").exists(), kills
-    manifest = json.loads((resumed / "checkpoint" / checkpoint.TRAIN_STATE_MANIFEST).read_text())
-    data = (resumed / "checkpoint" / manifest["params_file"]).read_bytes()
-    assert hashlib.sha256(data).hexdigest() == manifest["params_sha256"]  # whole: the next run can load it
+    assert len(checkpoint.read_train_state_arrays(resumed / "checkpoint")) > 0  # whole: the next run loads it
     # What the killed runs computed so far is what the uninterrupted run computed for those iterations.
     for k, v in _saved_outputs(resumed).items():
       np.testing.assert_array_equal(v, _saved_outputs(straight)[k][..., :kills[-1]], err_msg=k)
@@ -159,14 +161,15 @@ def test_resume_refuses_the_checkpoint_of_another_run(tmp_path, error_line):
               "config": {}}
   checkpoint.save_train_state(state, {"w": np.zeros(2, np.float32)},
                               metadata={"iterations": 2, "run": identity})
-  before = {p.name: p.read_bytes() for p in state.iterdir()}
+  files = lambda: {str(p.relative_to(state)): p.read_bytes() for p in sorted(state.rglob("*")) if p.is_file()}
+  before = files()
   argv = _command(out, "--resume")[3:]
   assert main(argv) == 2
   line = error_line("pcx.detect")
   # The differing parts are listed (config, confirm, target, ...): this identity has none of the run's.
   assert "cannot resume from" in line and "belongs to another run (it differs in config, " in line, line
   assert ", target, " in line, line
-  assert {p.name: p.read_bytes() for p in state.iterdir()} == before
+  assert files() == before
   assert sorted(os.listdir(out)) == ["checkpoint"]
 
 
@@ -227,42 +230,52 @@ def test_resume_refuses_another_runs_checkpoint_or_one_longer_than_asked(tmp_pat
   assert longer["iterations_run"] == 3  # asking for more iterations continues the same run
 
 
-class _Killed(BaseException):
-  """Stands for SIGKILL inside a save: nothing after it runs (not even `except Exception` handlers)."""
+class _Killed(Exception):
+  """Stands for SIGKILL inside a save, before orbax renames the finished step folder into place."""
 
 
-def test_a_save_killed_between_data_and_manifest_leaves_the_previous_checkpoint(tmp_path, monkeypatch):
+def test_a_save_killed_before_it_commits_leaves_the_previous_checkpoint(tmp_path, monkeypatch):
+  from orbax.checkpoint._src.path import atomicity
+
   folder = tmp_path / "state"
   first = {"w": np.arange(4, dtype=np.float32), "step": np.int32(2)}
   second = {"w": np.arange(4, dtype=np.float32) * 2, "step": np.int32(4)}
   checkpoint.save_train_state(folder, first, metadata={"iterations": 2})
-  real = checkpoint._atomic_write_bytes
+  before = sorted(p.name for p in folder.iterdir())
 
-  def dies_at_the_manifest(path, data):
-    if path.name == checkpoint.TRAIN_STATE_MANIFEST:
-      raise _Killed
-    real(path, data)
+  async def dies_at_the_commit(self, *args, **kwargs):
+    raise _Killed
 
-  monkeypatch.setattr(checkpoint, "_atomic_write_bytes", dies_at_the_manifest)
+  monkeypatch.setattr(atomicity.AtomicRenameTemporaryPath, "finalize", dies_at_the_commit)
   with pytest.raises(_Killed):
     checkpoint.save_train_state(folder, second, metadata={"iterations": 4})
   monkeypatch.undo()
-  assert len(list(folder.glob("train_state-*.npz"))) == 2  # the new data file is there, unreferenced
+  left = sorted(p.name for p in folder.iterdir())
+  assert len(left) == len(before) + 1 and set(before) < set(left)  # the new step's temporary folder is left
   loaded = checkpoint.load_train_state(folder, first)
   jax.tree.map(np.testing.assert_array_equal, loaded, first)
   assert checkpoint.read_train_state_metadata(folder) == {"iterations": 2}
-  # The next save commits and removes what the old manifest named and the orphan.
+  # The next save commits, and removes the previous step and the killed save's temporary folder.
   checkpoint.save_train_state(folder, second, metadata={"iterations": 4})
-  assert sorted(p.name for p in folder.iterdir() if p.suffix == ".npz") == [
-      json.loads((folder / checkpoint.TRAIN_STATE_MANIFEST).read_text())["params_file"]]
+  assert len(list(folder.iterdir())) == 1
   jax.tree.map(np.testing.assert_array_equal, checkpoint.load_train_state(folder, second), second)
+  assert checkpoint.read_train_state_metadata(folder) == {"iterations": 4}
 
 
-def test_a_checkpoint_with_the_old_data_file_name_still_loads(tmp_path):
+@pytest.mark.parametrize("data_file", [checkpoint.TRAIN_STATE_FILE, "train_state-0123456789abcdef.npz"])
+def test_a_checkpoint_in_the_pre_orbax_format_still_loads_and_is_replaced(tmp_path, data_file):
   folder = tmp_path / "state"
-  tree = {"w": np.ones(3, np.float32)}
+  tree = {"w": np.ones(3, np.float32), "key": np.array([0, 7], np.uint32)}
   checkpoint._write_pair(folder, checkpoint.TRAIN_STATE_FILE, checkpoint.TRAIN_STATE_MANIFEST,
                          checkpoint.flatten_pytree(tree),
-                         {"format": checkpoint.TRAIN_STATE_FORMAT, "version": 1, "metadata": {}})
-  assert (folder / "train_state.npz").is_file()
+                         {"format": checkpoint.TRAIN_STATE_FORMAT, "version": 1, "metadata": {"iterations": 2}},
+                         content_named=data_file != checkpoint.TRAIN_STATE_FILE)
+  assert checkpoint.has_train_state(folder)
   jax.tree.map(np.testing.assert_array_equal, checkpoint.load_train_state(folder, tree), tree)
+  assert checkpoint.read_train_state_metadata(folder) == {"iterations": 2}
+  with pytest.raises(checkpoint.CheckpointError, match="has shape"):
+    checkpoint.load_train_state(folder, {"w": np.ones(4, np.float32), "key": tree["key"]})
+  checkpoint.save_train_state(folder, {**tree, "w": tree["w"] * 3}, metadata={"iterations": 4})
+  assert not list(folder.glob("train_state*")) and len(list(folder.iterdir())) == 1
+  np.testing.assert_array_equal(checkpoint.load_train_state(folder, tree)["w"], tree["w"] * 3)
+  assert checkpoint.read_train_state_metadata(folder) == {"iterations": 4}
