@@ -1,4 +1,4 @@
-"""Agents and train states on disk as plain arrays: no pickle, no code execution on load.
+"""Agents as plain arrays (no pickle, no code execution on load); train states through orbax-checkpoint.
 
 An agent is a folder with two files:
   params.npz     the params pytree flattened to {"<key/path>": array} by `np.savez`
@@ -11,25 +11,29 @@ Agent folders are untrusted input: every check runs on the host before anything 
 bounded (a manifest by `MAX_MANIFEST_BYTES`, a params file and what it expands to by a small multiple of
 the size its policy needs), and zip members that are not plain `.npy` arrays are refused.
 
-Every file is written atomically (temp file in the same folder, fsync, `os.replace`), so a crash leaves either
-the old file or the new one, never half of one. The manifest is written last and carries the hash of the
-params, so a params file without its matching manifest is refused too.
+Every agent file is written atomically (temp file in the same folder, fsync, `os.replace`), so a crash leaves
+either the old file or the new one, never half of one. The manifest is written last and carries the hash of
+the params, so a params file without its matching manifest is refused too.
 
-A train state (any pytree) is saved the same way (`train_state-<hash>.npz` + `train_state.json`) and rebuilt
-by `load_train_state(path, template)` from a template pytree of the same structure (arrays or
-`jax.ShapeDtypeStruct`s, e.g. `jax.eval_shape(trainer.init, key)`). Its data file is named by its content, so
-a save killed between the data and the manifest leaves the previous pair whole (resumable); files the new
-manifest no longer names are removed after it is written.
+A train state (any pytree of arrays, e.g. a PPO `TrainState`; our own output, not untrusted input) is saved by
+`save_train_state(path, tree, metadata)` as the next step of an orbax `CheckpointManager` over `path`
+(synchronous, max_to_keep=1): `path/<step>/state` (`StandardSave`, OCDBT + zarr) and `path/<step>/metadata`
+(`JsonSave`). Orbax writes a step into a temporary folder and renames it when whole, and deletes the previous
+step only after that, so a save killed at any point leaves a loadable state (the previous one or the new one);
+the next save removes the killed one's temporary folder. `load_train_state(path, template)` restores the last
+step into a template pytree of the same structure (arrays or `jax.ShapeDtypeStruct`s, e.g.
+`jax.eval_shape(trainer.init, key)`) on the default device, after checking names, shapes and dtypes against
+orbax's metadata of the step (a mismatch is a one-line `CheckpointError`, as is any orbax read failure);
+floats must be finite. Raw PRNG key data (uint32), int and float arrays come back bit for bit.
+`read_train_state_metadata` reads the JSON only; `has_train_state` says whether there is a state to resume.
+A folder in the pre-orbax format (train_state.json naming train_state[-<hash>].npz) still loads, and the next
+save replaces it. orbax is imported on first use (about 2 s), so `import pcx` and the agent files need none
+of it.
 
-Why train states are not orbax-checkpoint's (measured 2026-12-18, orbax-checkpoint 0.12.13, jax 0.10.2, CPU):
-orbax works here (a `CheckpointManager` with `StandardSave` / `StandardRestore` round-trips float32 arrays,
-int32 scalars and uint32 key data exactly; max_to_keep=1 keeps the last step), and it is no faster: median of
-3 on the 2-core CPU under load, a 1 MB tree saved in 263 ms and restored in 109 ms (this module: 56 / 44 ms),
-a 32 MB tree 855 / 418 ms (840 / 599 ms); it writes 16 files per step (OCDBT) where this module writes 2, and
-its import takes seconds. The resume tests (tests/reliability/test_interruption.py, tests/test_checkpoint.py)
-assert this format's properties through its files (the manifest names a content-named data file and its
-sha256; a save killed before the manifest leaves the previous pair; old data file names still load; two runs
-that computed the same state leave the same files), so a switch would change what they assert.
+Measured 2026-12-18 (orbax-checkpoint 0.12.13, jax 0.10.2, the 2-core CPU under the load of other jobs, load
+average about 6; median of 5 in one process after one warm-up; a dict of float32 arrays plus a uint32 key and
+an int32 counter): a 1 MB tree saved in SAVE1 ms and restored in LOAD1 ms (the pre-orbax format: OLDS1 /
+OLDL1 ms), a 32 MB tree SAVE32 / LOAD32 ms (OLDS32 / OLDL32 ms).
 """
 
 from __future__ import annotations
@@ -64,6 +68,9 @@ PARAMS_FILE = "params.npz"
 TRAIN_STATE_FILE = "train_state.npz"
 """The data file name before content-named train states; still read when a manifest names it."""
 TRAIN_STATE_MANIFEST = "train_state.json"
+"""The manifest of a pre-orbax train state (still read)."""
+EMPTY_ITEM = "empty_arrays"
+"""The orbax item (JSON) that lists a train state's arrays without elements, which orbax cannot store."""
 _NP_SAVEZ_RESERVED = ("file", "allow_pickle")
 MAX_MANIFEST_BYTES = 16 << 20
 """Largest manifest read (a manifest holds a spec and metadata, e.g. a trigger: kilobytes)."""
@@ -446,7 +453,8 @@ def _ocp():
 
 
 def _handlers(ocp) -> dict[str, Any]:
-  return {"state": ocp.StandardCheckpointHandler(), "metadata": ocp.JsonCheckpointHandler()}
+  return {"state": ocp.StandardCheckpointHandler(), "metadata": ocp.JsonCheckpointHandler(),
+          EMPTY_ITEM: ocp.JsonCheckpointHandler()}
 
 
 def _train_state_manager(folder: pathlib.Path):
@@ -513,15 +521,19 @@ def save_train_state(path: str | os.PathLike, train_state: Any,
     raise CheckpointError(f"train state metadata is not JSON-able: {e}") from None
   host = jax.device_get(train_state)
   leaves = _savable_leaves(host)
-  host = jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(host), [a for _, a in leaves])
+  # orbax cannot store arrays without elements: such a leaf is None in the tree, its shape and dtype in JSON.
+  empty = {name: {"shape": list(a.shape), "dtype": a.dtype.str} for name, a in leaves if a.size == 0}
+  host = jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(host),
+                                      [None if a.size == 0 else a for _, a in leaves])
   ocp = _ocp()
   folder.mkdir(parents=True, exist_ok=True)
   manager = _train_state_manager(folder)
   try:
     steps = _steps(folder)
     step = steps[-1] + 1 if steps else 0
-    manager.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(host),
-                                               metadata=ocp.args.JsonSave(metadata)), force=True)
+    manager.save(step, args=ocp.args.Composite(**{"state": ocp.args.StandardSave(host),
+                                                  "metadata": ocp.args.JsonSave(metadata),
+                                                  EMPTY_ITEM: ocp.args.JsonSave(empty)}), force=True)
     manager.wait_until_finished()
   finally:
     manager.close()
@@ -551,17 +563,25 @@ def _restore(folder: pathlib.Path, step: int, what: str, **items) -> dict[str, A
     raise CheckpointError(f"{folder / str(step)}: the {what} cannot be read ({_one_line(e)})") from None
 
 
-def _stored_arrays(folder: pathlib.Path, step: int) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
-  """{key path name: (shape, dtype)} of the arrays in a step, from orbax's metadata (no array is read)."""
+def _stored_arrays(folder: pathlib.Path, step: int) -> tuple[dict[str, tuple[tuple[int, ...], np.dtype]],
+                                                              set[str]]:
+  """{key path name: (shape, dtype)} of the arrays in a step (from orbax's metadata and the JSON of the arrays
+  without elements; no array is read), and the names of those without elements."""
   try:
     with _reader() as reader:
       tree = reader.metadata((folder / str(step)).absolute()).item_metadata["state"]
     tree = getattr(tree, "tree", tree)
-    return {_path_name(p): (tuple(m.shape), np.dtype(m.dtype))
-            for p, m in jax.tree_util.tree_flatten_with_path(tree)[0]}
+    stored = {_path_name(p): (tuple(m.shape), np.dtype(m.dtype))
+              for p, m in jax.tree_util.tree_flatten_with_path(tree)[0]}
+    empty = _restore(folder, step, "train state", **{EMPTY_ITEM: _ocp().args.JsonRestore()})[EMPTY_ITEM]
+    for name, entry in empty.items():
+      stored[name] = (tuple(int(n) for n in entry["shape"]), np.dtype(entry["dtype"]))
+  except CheckpointError:
+    raise
   except Exception as e:  # noqa: BLE001
     raise CheckpointError(f"{folder / str(step)}: the train state's metadata cannot be read ({_one_line(e)})"
                           ) from None
+  return stored, set(empty)
 
 
 def load_train_state(path: str | os.PathLike, template: Any) -> Any:
@@ -584,7 +604,7 @@ def load_train_state(path: str | os.PathLike, template: Any) -> Any:
     return _load_legacy_train_state(folder, template)
   step = _latest(folder)
   what = str(folder / str(step))
-  stored = _stored_arrays(folder, step)
+  stored, empty = _stored_arrays(folder, step)
   leaves_with_path, treedef = jax.tree_util.tree_flatten_with_path(template)
   names = [_path_name(p) for p, _ in leaves_with_path]
   missing = [n for n in names if n not in stored]
@@ -603,14 +623,21 @@ def load_train_state(path: str | os.PathLike, template: Any) -> Any:
     if dtype != np.dtype(ref.dtype):
       raise CheckpointError(f"{what}: array {name!r} has dtype {dtype}, expected {np.dtype(ref.dtype)}")
   sharding = jax.sharding.SingleDeviceSharding(jax.devices()[0])
-  abstract = jax.tree_util.tree_unflatten(
-      treedef, [jax.ShapeDtypeStruct(tuple(r.shape), r.dtype, sharding=sharding) for _, r in leaves_with_path])
+  abstract = jax.tree_util.tree_unflatten(treedef, [
+      None if name in empty else jax.ShapeDtypeStruct(tuple(r.shape), r.dtype, sharding=sharding)
+      for name, (_, r) in zip(names, leaves_with_path)])
   state = _restore(folder, step, "train state", state=_ocp().args.StandardRestore(abstract))["state"]
-  for name, leaf in zip(names, jax.tree_util.tree_leaves(state)):
-    arr = np.asarray(leaf)
+  restored = {_path_name(p): leaf for p, leaf in jax.tree_util.tree_flatten_with_path(state)[0]}
+  leaves = []
+  for name, (_, ref) in zip(names, leaves_with_path):
+    if name in empty:  # a transfer, not `jnp.zeros` (which compiles per shape)
+      leaves.append(jax.device_put(np.zeros(ref.shape, ref.dtype), sharding))
+      continue
+    arr = np.asarray(restored[name])
     if np.issubdtype(arr.dtype, np.inexact) and not np.all(np.isfinite(arr)):
       raise CheckpointError(f"{what}: array {name!r} has {int(np.sum(~np.isfinite(arr)))} non-finite value(s)")
-  return jax.tree_util.tree_unflatten(treedef, jax.tree_util.tree_leaves(state))
+    leaves.append(restored[name])
+  return jax.tree_util.tree_unflatten(treedef, leaves)
 
 
 def read_train_state_arrays(path: str | os.PathLike) -> dict[str, np.ndarray]:
@@ -620,8 +647,13 @@ def read_train_state_arrays(path: str | os.PathLike) -> dict[str, np.ndarray]:
     manifest = _read_manifest(folder, TRAIN_STATE_MANIFEST, TRAIN_STATE_FORMAT, CheckpointError)
     return _read_npz(folder, manifest, CheckpointError)[0]
   step = _latest(folder)
-  state = _restore(folder, step, "train state", state=_ocp().args.StandardRestore())["state"]
-  return {_path_name(p): np.asarray(leaf) for p, leaf in jax.tree_util.tree_flatten_with_path(state)[0]}
+  ocp = _ocp()
+  items = _restore(folder, step, "train state", state=ocp.args.StandardRestore(),
+                   **{EMPTY_ITEM: ocp.args.JsonRestore()})
+  arrays = {_path_name(p): np.asarray(leaf) for p, leaf in jax.tree_util.tree_flatten_with_path(items["state"])[0]}
+  for name, entry in items[EMPTY_ITEM].items():
+    arrays[name] = np.zeros(entry["shape"], np.dtype(entry["dtype"]))
+  return dict(sorted(arrays.items()))
 
 
 def read_train_state_metadata(path: str | os.PathLike) -> dict[str, Any]:

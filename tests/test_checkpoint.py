@@ -220,7 +220,8 @@ def test_train_state_round_trip_is_exact_and_deterministic(tmp_path):
   floats = rng.integers(0, 2**32, size=64, dtype=np.uint64).astype(np.uint32).view(np.float32)
   floats = np.concatenate([floats[np.isfinite(floats)], np.float32([0.0, -0.0, 1e-45, -3.4e38])])
   state = {"key": jax.random.split(jax.random.PRNGKey(9), 3), "count": jnp.int32(-2**31 + 5),
-           "ints": jnp.asarray(rng.integers(-2**31, 2**31, size=(2, 5)), jnp.int32), "x": jnp.asarray(floats)}
+           "ints": jnp.asarray(rng.integers(-2**31, 2**31, size=(2, 5)), jnp.int32), "x": jnp.asarray(floats),
+           "none": jnp.zeros((3, 0), jnp.float32)}  # orbax stores no array without elements: pcx does
   for name in ("a", "b"):
     checkpoint.save_train_state(tmp_path / name, state, metadata={"run": [1, "x", {"y": None}], "f": 0.1})
   loaded = [checkpoint.load_train_state(tmp_path / n, jax.eval_shape(lambda: state)) for n in ("a", "b")]
@@ -231,7 +232,7 @@ def test_train_state_round_trip_is_exact_and_deterministic(tmp_path):
       assert got.tobytes() == want.tobytes(), k  # bit for bit: -0.0 and subnormals included
   assert checkpoint.read_train_state_metadata(tmp_path / "b") == {"run": [1, "x", {"y": None}], "f": 0.1}
   arrays = [checkpoint.read_train_state_arrays(tmp_path / n) for n in ("a", "b")]
-  assert sorted(arrays[0]) == ["count", "ints", "key", "x"]
+  assert sorted(arrays[0]) == ["count", "ints", "key", "none", "x"] and arrays[0]["none"].shape == (3, 0)
   jax.tree.map(np.testing.assert_array_equal, arrays[0], arrays[1])
 
 
@@ -250,6 +251,9 @@ def test_train_state_refusals_are_one_line(tmp_path):
   assert checkpoint.has_train_state(tmp_path / "ts") and checkpoint.read_train_state_metadata(tmp_path / "ts") == {}
   with pytest.raises(CheckpointError, match="'n' has dtype int32, expected float32"):
     checkpoint.load_train_state(tmp_path / "ts", {**template, "n": jax.ShapeDtypeStruct((), jnp.float32)})
+  checkpoint.save_train_state(tmp_path / "empty", {"e": jnp.zeros((0, 2))})
+  with pytest.raises(CheckpointError, match=r"'e' has shape \(0, 2\), expected \(0, 3\)"):
+    checkpoint.load_train_state(tmp_path / "empty", {"e": jax.ShapeDtypeStruct((0, 3), jnp.float32)})
   with pytest.raises(CheckpointError, match=r"missing 1 array\(s\) e.g. \['v'\]"):
     checkpoint.load_train_state(tmp_path / "ts", {**template, "v": template["n"]})
   checkpoint.save_train_state(tmp_path / "nan", {**state, "w": state["w"].at[0, 1].set(jnp.inf)})
