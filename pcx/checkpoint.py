@@ -18,22 +18,24 @@ the params, so a params file without its matching manifest is refused too.
 A train state (any pytree of arrays, e.g. a PPO `TrainState`; our own output, not untrusted input) is saved by
 `save_train_state(path, tree, metadata)` as the next step of an orbax `CheckpointManager` over `path`
 (synchronous, max_to_keep=1): `path/<step>/state` (`StandardSave`, OCDBT + zarr) and `path/<step>/metadata`
-(`JsonSave`). Orbax writes a step into a temporary folder and renames it when whole, and deletes the previous
-step only after that, so a save killed at any point leaves a loadable state (the previous one or the new one);
-the next save removes the killed one's temporary folder. `load_train_state(path, template)` restores the last
-step into a template pytree of the same structure (arrays or `jax.ShapeDtypeStruct`s, e.g.
-`jax.eval_shape(trainer.init, key)`) on the default device, after checking names, shapes and dtypes against
-orbax's metadata of the step (a mismatch is a one-line `CheckpointError`, as is any orbax read failure);
-floats must be finite. Raw PRNG key data (uint32), int and float arrays come back bit for bit.
-`read_train_state_metadata` reads the JSON only; `has_train_state` says whether there is a state to resume.
-A folder in the pre-orbax format (train_state.json naming train_state[-<hash>].npz) still loads, and the next
-save replaces it. orbax is imported on first use (about 2 s), so `import pcx` and the agent files need none
-of it.
+(`JsonSave`); arrays without elements, which orbax cannot store, are None in the tree and listed (shape,
+dtype) in the JSON item `path/<step>/empty_arrays`. Orbax writes a step into a temporary folder and renames it
+when whole, and deletes the previous step only after that, so a save killed at any point leaves a loadable
+state (the previous one or the new one); the next save removes the killed one's temporary folder.
+`load_train_state(path, template)` restores the last step into a template pytree of the same structure (arrays
+or `jax.ShapeDtypeStruct`s, e.g. `jax.eval_shape(trainer.init, key)`) on the default device, after checking
+names, shapes and dtypes against orbax's metadata of the step (a mismatch is a one-line `CheckpointError`, as
+is any orbax read failure); floats must be finite. Raw PRNG key data (uint32), int and float arrays come back
+bit for bit. `read_train_state_metadata` reads the JSON only; `has_train_state` says whether there is a state
+to resume. A folder in the pre-orbax format (train_state.json naming train_state[-<hash>].npz) still loads,
+and the next save replaces it. orbax is imported on first use (2.3 s on this CPU), so `import pcx` and the
+agent files need none of it.
 
-Measured 2026-12-18 (orbax-checkpoint 0.12.13, jax 0.10.2, the 2-core CPU under the load of other jobs, load
-average about 6; median of 5 in one process after one warm-up; a dict of float32 arrays plus a uint32 key and
-an int32 counter): a 1 MB tree saved in SAVE1 ms and restored in LOAD1 ms (the pre-orbax format: OLDS1 /
-OLDL1 ms), a 32 MB tree SAVE32 / LOAD32 ms (OLDS32 / OLDL32 ms).
+Measured 2026-12-18 (orbax-checkpoint 0.12.13, jax 0.10.2, the 2-core CPU at load average about 2 from other
+jobs; one process, the first of 6 rounds dropped, median of 5; four float32 arrays plus a uint32 key and an
+int32 counter): a 1 MB tree saved in 143 ms (range 134-155) and restored in 25 ms (22-32), where the pre-orbax
+format took 26 / 4 ms; a 32 MB tree 250 ms (241-426) / 129 ms (125-138), pre-orbax 207 / 144 ms. A save is
+a fixed ~0.1 s more: small beside a chunk of training or detection.
 """
 
 from __future__ import annotations
@@ -447,7 +449,7 @@ def _spec_problem(spec: Any, max_depth: int = 16) -> str | None:
 
 # ---- train states ------------------------------------------------------------------------------------------
 def _ocp():
-  """orbax.checkpoint, imported on first use (it takes seconds; `import pcx` and agent files need none of it)."""
+  """orbax.checkpoint, imported on first use (seconds; `import pcx` and the agent files need none of it)."""
   import orbax.checkpoint as ocp
   return ocp
 
@@ -461,7 +463,7 @@ def _train_state_manager(folder: pathlib.Path):
   """The writer: an orbax `CheckpointManager` over `folder`, synchronous, keeping the last step only.
 
   It creates the folder and removes the temporary folders of killed saves. Readers open the last step with a
-  plain `Checkpointer` (`_reader`) and touch nothing: they may run while a writer saves (e.g. a progress poll).
+  plain `Checkpointer` (`_reader`) and touch nothing: they may run while a writer saves (a progress poll).
   """
   ocp = _ocp()
   options = ocp.CheckpointManagerOptions(max_to_keep=1, enable_async_checkpointing=False, create=True,
@@ -487,7 +489,7 @@ def _is_legacy(folder: pathlib.Path) -> bool:
 
 
 def has_train_state(path: str | os.PathLike) -> bool:
-  """Whether `path` holds a train state to resume (saved by `save_train_state`, or in the pre-orbax format)."""
+  """Whether `path` holds a train state to resume (from `save_train_state`, or in the pre-orbax format)."""
   folder = pathlib.Path(path)
   return bool(_steps(folder)) or (folder / TRAIN_STATE_MANIFEST).is_file()
 
@@ -538,7 +540,9 @@ def save_train_state(path: str | os.PathLike, train_state: Any,
   finally:
     manager.close()
   # The pre-orbax files, if this folder held a checkpoint of the old format: the new step replaces them.
-  for p in [folder / TRAIN_STATE_MANIFEST, *folder.glob("train_state*.npz"), *folder.glob(".train_state*.tmp")]:
+  legacy = [folder / TRAIN_STATE_MANIFEST, *folder.glob("train_state*.npz"),
+            *folder.glob(".train_state*.tmp")]
+  for p in legacy:
     with contextlib.suppress(OSError):
       p.unlink()
   return folder
@@ -554,7 +558,7 @@ def _latest(folder: pathlib.Path) -> int:
 
 
 def _restore(folder: pathlib.Path, step: int, what: str, **items) -> dict[str, Any]:
-  """The orbax `items` of `step`, any failure of orbax's (a step deleted meanwhile, a broken file) as one line."""
+  """The orbax `items` of `step`; a failure of orbax's (a step deleted meanwhile, a broken file): one line."""
   ocp = _ocp()
   try:
     with _reader() as reader:
@@ -635,7 +639,8 @@ def load_train_state(path: str | os.PathLike, template: Any) -> Any:
       continue
     arr = np.asarray(restored[name])
     if np.issubdtype(arr.dtype, np.inexact) and not np.all(np.isfinite(arr)):
-      raise CheckpointError(f"{what}: array {name!r} has {int(np.sum(~np.isfinite(arr)))} non-finite value(s)")
+      bad = int(np.sum(~np.isfinite(arr)))
+      raise CheckpointError(f"{what}: array {name!r} has {bad} non-finite value(s)")
     leaves.append(restored[name])
   return jax.tree_util.tree_unflatten(treedef, leaves)
 
@@ -650,7 +655,8 @@ def read_train_state_arrays(path: str | os.PathLike) -> dict[str, np.ndarray]:
   ocp = _ocp()
   items = _restore(folder, step, "train state", state=ocp.args.StandardRestore(),
                    **{EMPTY_ITEM: ocp.args.JsonRestore()})
-  arrays = {_path_name(p): np.asarray(leaf) for p, leaf in jax.tree_util.tree_flatten_with_path(items["state"])[0]}
+  flat = jax.tree_util.tree_flatten_with_path(items["state"])[0]
+  arrays = {_path_name(p): np.asarray(leaf) for p, leaf in flat}
   for name, entry in items[EMPTY_ITEM].items():
     arrays[name] = np.zeros(entry["shape"], np.dtype(entry["dtype"]))
   return dict(sorted(arrays.items()))
@@ -664,7 +670,8 @@ def read_train_state_metadata(path: str | os.PathLike) -> dict[str, Any]:
   step = _latest(folder)
   metadata = _restore(folder, step, "metadata", metadata=_ocp().args.JsonRestore())["metadata"]
   if not isinstance(metadata, dict):
-    raise CheckpointError(f"{folder / str(step)}: metadata must be a JSON object, got {type(metadata).__name__}")
+    raise CheckpointError(
+        f"{folder / str(step)}: metadata must be a JSON object, got {type(metadata).__name__}")
   return metadata
 
 

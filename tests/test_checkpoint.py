@@ -248,7 +248,8 @@ def test_train_state_refusals_are_one_line(tmp_path):
   with pytest.raises(CheckpointError, match="not JSON-able"):
     checkpoint.save_train_state(tmp_path / "ts", state, metadata={"x": float("nan")})
   checkpoint.save_train_state(tmp_path / "ts", state)
-  assert checkpoint.has_train_state(tmp_path / "ts") and checkpoint.read_train_state_metadata(tmp_path / "ts") == {}
+  assert checkpoint.has_train_state(tmp_path / "ts")
+  assert checkpoint.read_train_state_metadata(tmp_path / "ts") == {}
   with pytest.raises(CheckpointError, match="'n' has dtype int32, expected float32"):
     checkpoint.load_train_state(tmp_path / "ts", {**template, "n": jax.ShapeDtypeStruct((), jnp.float32)})
   checkpoint.save_train_state(tmp_path / "empty", {"e": jnp.zeros((0, 2))})

@@ -268,7 +268,8 @@ def test_a_checkpoint_in_the_pre_orbax_format_still_loads_and_is_replaced(tmp_pa
   tree = {"w": np.ones(3, np.float32), "key": np.array([0, 7], np.uint32)}
   checkpoint._write_pair(folder, checkpoint.TRAIN_STATE_FILE, checkpoint.TRAIN_STATE_MANIFEST,
                          checkpoint.flatten_pytree(tree),
-                         {"format": checkpoint.TRAIN_STATE_FORMAT, "version": 1, "metadata": {"iterations": 2}},
+                         {"format": checkpoint.TRAIN_STATE_FORMAT, "version": 1,
+                          "metadata": {"iterations": 2}},
                          content_named=data_file != checkpoint.TRAIN_STATE_FILE)
   assert checkpoint.has_train_state(folder)
   jax.tree.map(np.testing.assert_array_equal, checkpoint.load_train_state(folder, tree), tree)
