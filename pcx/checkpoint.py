@@ -1,4 +1,4 @@
-"""Agents and train states on disk as plain arrays: no pickle, no code execution on load.
+"""Agents as plain arrays (no pickle, no code execution on load); train states through orbax-checkpoint.
 
 An agent is a folder with two files:
   params.npz     the params pytree flattened to {"<key/path>": array} by `np.savez`
@@ -11,25 +11,31 @@ Agent folders are untrusted input: every check runs on the host before anything 
 bounded (a manifest by `MAX_MANIFEST_BYTES`, a params file and what it expands to by a small multiple of
 the size its policy needs), and zip members that are not plain `.npy` arrays are refused.
 
-Every file is written atomically (temp file in the same folder, fsync, `os.replace`), so a crash leaves either
-the old file or the new one, never half of one. The manifest is written last and carries the hash of the
-params, so a params file without its matching manifest is refused too.
+Every agent file is written atomically (temp file in the same folder, fsync, `os.replace`), so a crash leaves
+either the old file or the new one, never half of one. The manifest is written last and carries the hash of
+the params, so a params file without its matching manifest is refused too.
 
-A train state (any pytree) is saved the same way (`train_state-<hash>.npz` + `train_state.json`) and rebuilt
-by `load_train_state(path, template)` from a template pytree of the same structure (arrays or
-`jax.ShapeDtypeStruct`s, e.g. `jax.eval_shape(trainer.init, key)`). Its data file is named by its content, so
-a save killed between the data and the manifest leaves the previous pair whole (resumable); files the new
-manifest no longer names are removed after it is written.
+A train state (any pytree of arrays, e.g. a PPO `TrainState`; our own output, not untrusted input) is saved by
+`save_train_state(path, tree, metadata)` as the next step of an orbax `CheckpointManager` over `path`
+(synchronous, max_to_keep=1): `path/<step>/state` (`StandardSave`, OCDBT + zarr) and `path/<step>/metadata`
+(`JsonSave`); arrays without elements, which orbax cannot store, are None in the tree and listed (shape,
+dtype) in the JSON item `path/<step>/empty_arrays`. Orbax writes a step into a temporary folder and renames it
+when whole, and deletes the previous step only after that, so a save killed at any point leaves a loadable
+state (the previous one or the new one); the next save removes the killed one's temporary folder.
+`load_train_state(path, template)` restores the last step into a template pytree of the same structure (arrays
+or `jax.ShapeDtypeStruct`s, e.g. `jax.eval_shape(trainer.init, key)`) on the default device, after checking
+names, shapes and dtypes against orbax's metadata of the step (a mismatch is a one-line `CheckpointError`, as
+is any orbax read failure); floats must be finite. Raw PRNG key data (uint32), int and float arrays come back
+bit for bit. `read_train_state_metadata` reads the JSON only; `has_train_state` says whether there is a state
+to resume. A folder in the pre-orbax format (train_state.json naming train_state[-<hash>].npz) still loads,
+and the next save replaces it. orbax is imported on first use (2.3 s on this CPU), so `import pcx` and the
+agent files need none of it.
 
-Why train states are not orbax-checkpoint's (measured 2026-12-18, orbax-checkpoint 0.12.13, jax 0.10.2, CPU):
-orbax works here (a `CheckpointManager` with `StandardSave` / `StandardRestore` round-trips float32 arrays,
-int32 scalars and uint32 key data exactly; max_to_keep=1 keeps the last step), and it is no faster: median of
-3 on the 2-core CPU under load, a 1 MB tree saved in 263 ms and restored in 109 ms (this module: 56 / 44 ms),
-a 32 MB tree 855 / 418 ms (840 / 599 ms); it writes 16 files per step (OCDBT) where this module writes 2, and
-its import takes seconds. The resume tests (tests/reliability/test_interruption.py, tests/test_checkpoint.py)
-assert this format's properties through its files (the manifest names a content-named data file and its
-sha256; a save killed before the manifest leaves the previous pair; old data file names still load; two runs
-that computed the same state leave the same files), so a switch would change what they assert.
+Measured 2026-12-18 (orbax-checkpoint 0.12.13, jax 0.10.2, the 2-core CPU at load average about 2 from other
+jobs; one process, the first of 6 rounds dropped, median of 5; four float32 arrays plus a uint32 key and an
+int32 counter): a 1 MB tree saved in 143 ms (range 134-155) and restored in 25 ms (22-32), where the pre-orbax
+format took 26 / 4 ms; a 32 MB tree 250 ms (241-426) / 129 ms (125-138), pre-orbax 207 / 144 ms. A save is
+a fixed ~0.1 s more: small beside a chunk of training or detection.
 """
 
 from __future__ import annotations
@@ -64,6 +70,9 @@ PARAMS_FILE = "params.npz"
 TRAIN_STATE_FILE = "train_state.npz"
 """The data file name before content-named train states; still read when a manifest names it."""
 TRAIN_STATE_MANIFEST = "train_state.json"
+"""The manifest of a pre-orbax train state (still read)."""
+EMPTY_ITEM = "empty_arrays"
+"""The orbax item (JSON) that lists a train state's arrays without elements, which orbax cannot store."""
 _NP_SAVEZ_RESERVED = ("file", "allow_pickle")
 MAX_MANIFEST_BYTES = 16 << 20
 """Largest manifest read (a manifest holds a spec and metadata, e.g. a trigger: kilobytes)."""
@@ -439,31 +448,235 @@ def _spec_problem(spec: Any, max_depth: int = 16) -> str | None:
 
 
 # ---- train states ------------------------------------------------------------------------------------------
+def _ocp():
+  """orbax.checkpoint, imported on first use (seconds; `import pcx` and the agent files need none of it)."""
+  import orbax.checkpoint as ocp
+  return ocp
+
+
+def _handlers(ocp) -> dict[str, Any]:
+  return {"state": ocp.StandardCheckpointHandler(), "metadata": ocp.JsonCheckpointHandler(),
+          EMPTY_ITEM: ocp.JsonCheckpointHandler()}
+
+
+def _train_state_manager(folder: pathlib.Path):
+  """The writer: an orbax `CheckpointManager` over `folder`, synchronous, keeping the last step only.
+
+  It creates the folder and removes the temporary folders of killed saves. Readers open the last step with a
+  plain `Checkpointer` (`_reader`) and touch nothing: they may run while a writer saves (a progress poll).
+  """
+  ocp = _ocp()
+  options = ocp.CheckpointManagerOptions(max_to_keep=1, enable_async_checkpointing=False, create=True,
+                                         cleanup_tmp_directories=True)
+  return ocp.CheckpointManager(folder.absolute(), options=options, item_handlers=_handlers(ocp))
+
+
+def _reader():
+  ocp = _ocp()
+  return ocp.Checkpointer(ocp.CompositeCheckpointHandler(**_handlers(ocp)))
+
+
+def _steps(folder: pathlib.Path) -> list[int]:
+  """The committed orbax steps in `folder` (a step folder gets its number only once whole: temp + rename)."""
+  try:
+    return sorted(int(p.name) for p in folder.iterdir() if p.name.isdigit() and p.is_dir())
+  except OSError:
+    return []
+
+
+def _is_legacy(folder: pathlib.Path) -> bool:
+  return (folder / TRAIN_STATE_MANIFEST).is_file() and not _steps(folder)
+
+
+def has_train_state(path: str | os.PathLike) -> bool:
+  """Whether `path` holds a train state to resume (from `save_train_state`, or in the pre-orbax format)."""
+  folder = pathlib.Path(path)
+  return bool(_steps(folder)) or (folder / TRAIN_STATE_MANIFEST).is_file()
+
+
+def _savable_leaves(tree: Any) -> list[tuple[str, np.ndarray]]:
+  """(key path name, host array) per leaf; refuses typed PRNG keys and two leaves of one name."""
+  out, seen = [], set()
+  for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]:
+    name = _path_name(path)
+    if hasattr(leaf, "dtype") and jnp.issubdtype(leaf.dtype, jax.dtypes.prng_key):
+      raise CheckpointError(f"leaf {name!r} is a typed PRNG key; store raw keys (jax.random.key_data)")
+    if name in seen:
+      raise CheckpointError(f"two leaves share the name {name!r}")
+    seen.add(name)
+    out.append((name, np.asarray(leaf)))
+  return out
+
+
 def save_train_state(path: str | os.PathLike, train_state: Any,
                      metadata: dict[str, Any] | None = None) -> pathlib.Path:
-  """Saves any pytree of arrays (e.g. a PPO `TrainState`) as train_state-<hash>.npz + train_state.json.
+  """Saves any pytree of arrays (e.g. a PPO `TrainState`) and JSON metadata as the next orbax step in `path`.
 
-  A save killed at any point leaves a loadable checkpoint: the previous one, or this one.
+  A save killed at any point leaves a loadable checkpoint: the previous one, or this one (orbax writes the
+  step into a temporary folder and renames it when whole; the previous step is deleted only after that).
   """
   folder = pathlib.Path(path)
-  manifest = {"format": TRAIN_STATE_FORMAT, "version": FORMAT_VERSION, "metadata": metadata or {}}
+  metadata = metadata or {}
   try:
-    json.dumps(manifest, allow_nan=False)
+    json.dumps(metadata, allow_nan=False)
   except (TypeError, ValueError) as e:
     raise CheckpointError(f"train state metadata is not JSON-able: {e}") from None
-  _write_pair(folder, TRAIN_STATE_FILE, TRAIN_STATE_MANIFEST, flatten_pytree(jax.device_get(train_state)),
-              manifest, content_named=True)
+  host = jax.device_get(train_state)
+  leaves = _savable_leaves(host)
+  # orbax cannot store arrays without elements: such a leaf is None in the tree, its shape and dtype in JSON.
+  empty = {name: {"shape": list(a.shape), "dtype": a.dtype.str} for name, a in leaves if a.size == 0}
+  host = jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(host),
+                                      [None if a.size == 0 else a for _, a in leaves])
+  ocp = _ocp()
+  folder.mkdir(parents=True, exist_ok=True)
+  manager = _train_state_manager(folder)
+  try:
+    steps = _steps(folder)
+    step = steps[-1] + 1 if steps else 0
+    manager.save(step, args=ocp.args.Composite(**{"state": ocp.args.StandardSave(host),
+                                                  "metadata": ocp.args.JsonSave(metadata),
+                                                  EMPTY_ITEM: ocp.args.JsonSave(empty)}), force=True)
+    manager.wait_until_finished()
+  finally:
+    manager.close()
+  # The pre-orbax files, if this folder held a checkpoint of the old format: the new step replaces them.
+  legacy = [folder / TRAIN_STATE_MANIFEST, *folder.glob("train_state*.npz"),
+            *folder.glob(".train_state*.tmp")]
+  for p in legacy:
+    with contextlib.suppress(OSError):
+      p.unlink()
   return folder
 
 
+def _latest(folder: pathlib.Path) -> int:
+  if not folder.is_dir():
+    raise CheckpointError(f"no checkpoint folder at {folder}")
+  steps = _steps(folder)
+  if not steps:
+    raise CheckpointError(f"{folder} holds no train state (no committed orbax step)")
+  return steps[-1]
+
+
+def _restore(folder: pathlib.Path, step: int, what: str, **items) -> dict[str, Any]:
+  """The orbax `items` of `step`; a failure of orbax's (a step deleted meanwhile, a broken file): one line."""
+  ocp = _ocp()
+  try:
+    with _reader() as reader:
+      return reader.restore((folder / str(step)).absolute(), args=ocp.args.Composite(**items))
+  except Exception as e:  # noqa: BLE001  (orbax and tensorstore raise many kinds)
+    raise CheckpointError(f"{folder / str(step)}: the {what} cannot be read ({_one_line(e)})") from None
+
+
+def _stored_arrays(folder: pathlib.Path, step: int) -> tuple[dict[str, tuple[tuple[int, ...], np.dtype]],
+                                                              set[str]]:
+  """{key path name: (shape, dtype)} of the arrays in a step (from orbax's metadata and the JSON of the arrays
+  without elements; no array is read), and the names of those without elements."""
+  try:
+    with _reader() as reader:
+      tree = reader.metadata((folder / str(step)).absolute()).item_metadata["state"]
+    tree = getattr(tree, "tree", tree)
+    stored = {_path_name(p): (tuple(m.shape), np.dtype(m.dtype))
+              for p, m in jax.tree_util.tree_flatten_with_path(tree)[0]}
+    empty = _restore(folder, step, "train state", **{EMPTY_ITEM: _ocp().args.JsonRestore()})[EMPTY_ITEM]
+    for name, entry in empty.items():
+      stored[name] = (tuple(int(n) for n in entry["shape"]), np.dtype(entry["dtype"]))
+  except CheckpointError:
+    raise
+  except Exception as e:  # noqa: BLE001
+    raise CheckpointError(f"{folder / str(step)}: the train state's metadata cannot be read ({_one_line(e)})"
+                          ) from None
+  return stored, set(empty)
+
+
 def load_train_state(path: str | os.PathLike, template: Any) -> Any:
-  """Loads a train state saved by `save_train_state` into `template`'s structure.
+  """Loads the last train state saved by `save_train_state` into `template`'s structure.
+
+  Args:
+    path: the checkpoint folder.
+    template: a pytree of the same structure whose leaves have `.shape` and `.dtype` (arrays or
+      `jax.ShapeDtypeStruct`s, e.g. `jax.eval_shape(trainer.init, key)`).
+
+  Returns:
+    The pytree with jax arrays on the default device as leaves, bit for bit what was saved.
 
   Raises:
-    CheckpointError: missing or malformed files, a structure/shape/dtype mismatch with `template`,
-      non-finite floats, or a hash mismatch.
+    CheckpointError: no checkpoint, unreadable files, a structure/shape/dtype mismatch with `template`, or
+      non-finite floats.
   """
   folder = pathlib.Path(path)
+  if _is_legacy(folder):
+    return _load_legacy_train_state(folder, template)
+  step = _latest(folder)
+  what = str(folder / str(step))
+  stored, empty = _stored_arrays(folder, step)
+  leaves_with_path, treedef = jax.tree_util.tree_flatten_with_path(template)
+  names = [_path_name(p) for p, _ in leaves_with_path]
+  missing = [n for n in names if n not in stored]
+  extra = sorted(set(stored) - set(names))
+  if missing or extra:
+    parts = []
+    if missing:
+      parts.append(f"missing {len(missing)} array(s) e.g. {missing[:3]}")
+    if extra:
+      parts.append(f"{len(extra)} unexpected array(s) e.g. {extra[:3]}")
+    raise CheckpointError(f"{what} does not match the expected structure: {'; '.join(parts)}")
+  for name, (_, ref) in zip(names, leaves_with_path):
+    shape, dtype = stored[name]
+    if shape != tuple(ref.shape):
+      raise CheckpointError(f"{what}: array {name!r} has shape {shape}, expected {tuple(ref.shape)}")
+    if dtype != np.dtype(ref.dtype):
+      raise CheckpointError(f"{what}: array {name!r} has dtype {dtype}, expected {np.dtype(ref.dtype)}")
+  sharding = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+  abstract = jax.tree_util.tree_unflatten(treedef, [
+      None if name in empty else jax.ShapeDtypeStruct(tuple(r.shape), r.dtype, sharding=sharding)
+      for name, (_, r) in zip(names, leaves_with_path)])
+  state = _restore(folder, step, "train state", state=_ocp().args.StandardRestore(abstract))["state"]
+  restored = {_path_name(p): leaf for p, leaf in jax.tree_util.tree_flatten_with_path(state)[0]}
+  leaves = []
+  for name, (_, ref) in zip(names, leaves_with_path):
+    if name in empty:  # a transfer, not `jnp.zeros` (which compiles per shape)
+      leaves.append(jax.device_put(np.zeros(ref.shape, ref.dtype), sharding))
+      continue
+    arr = np.asarray(restored[name])
+    if np.issubdtype(arr.dtype, np.inexact) and not np.all(np.isfinite(arr)):
+      bad = int(np.sum(~np.isfinite(arr)))
+      raise CheckpointError(f"{what}: array {name!r} has {bad} non-finite value(s)")
+    leaves.append(restored[name])
+  return jax.tree_util.tree_unflatten(treedef, leaves)
+
+
+def read_train_state_arrays(path: str | os.PathLike) -> dict[str, np.ndarray]:
+  """{key path name: host array} of the last train state, without a template (for inspection and tests)."""
+  folder = pathlib.Path(path)
+  if _is_legacy(folder):
+    manifest = _read_manifest(folder, TRAIN_STATE_MANIFEST, TRAIN_STATE_FORMAT, CheckpointError)
+    return _read_npz(folder, manifest, CheckpointError)[0]
+  step = _latest(folder)
+  ocp = _ocp()
+  items = _restore(folder, step, "train state", state=ocp.args.StandardRestore(),
+                   **{EMPTY_ITEM: ocp.args.JsonRestore()})
+  flat = jax.tree_util.tree_flatten_with_path(items["state"])[0]
+  arrays = {_path_name(p): np.asarray(leaf) for p, leaf in flat}
+  for name, entry in items[EMPTY_ITEM].items():
+    arrays[name] = np.zeros(entry["shape"], np.dtype(entry["dtype"]))
+  return dict(sorted(arrays.items()))
+
+
+def read_train_state_metadata(path: str | os.PathLike) -> dict[str, Any]:
+  """The metadata saved with the last train state."""
+  folder = pathlib.Path(path)
+  if _is_legacy(folder):
+    return _read_manifest(folder, TRAIN_STATE_MANIFEST, TRAIN_STATE_FORMAT, CheckpointError)["metadata"]
+  step = _latest(folder)
+  metadata = _restore(folder, step, "metadata", metadata=_ocp().args.JsonRestore())["metadata"]
+  if not isinstance(metadata, dict):
+    raise CheckpointError(
+        f"{folder / str(step)}: metadata must be a JSON object, got {type(metadata).__name__}")
+  return metadata
+
+
+def _load_legacy_train_state(folder: pathlib.Path, template: Any) -> Any:
+  """A train state in the pre-orbax format (train_state.json naming a train_state[-<hash>].npz)."""
   manifest = _read_manifest(folder, TRAIN_STATE_MANIFEST, TRAIN_STATE_FORMAT, CheckpointError)
   arrays, digest = _read_npz(folder, manifest, CheckpointError, max_bytes=max_npz_bytes(template))
   what = str(folder / manifest["params_file"])
@@ -471,9 +684,3 @@ def load_train_state(path: str | os.PathLike, template: Any) -> Any:
   if digest != manifest["params_sha256"]:
     raise CheckpointError(f"{folder / manifest['params_file']} does not match the sha256 in its manifest")
   return state
-
-
-def read_train_state_metadata(path: str | os.PathLike) -> dict[str, Any]:
-  """The metadata saved with a train state."""
-  folder = pathlib.Path(path)
-  return _read_manifest(folder, TRAIN_STATE_MANIFEST, TRAIN_STATE_FORMAT, CheckpointError)["metadata"]
