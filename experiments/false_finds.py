@@ -59,9 +59,10 @@ def _parser() -> argparse.ArgumentParser:
 def summarise_checkpoint(state_dir: pathlib.Path) -> dict[str, dict]:
   """`summarise`'s figures per target from a screen's checkpoint (OUT/state/<setting>/<names>/checkpoint)."""
   import numpy as np
-  meta = json.loads((state_dir / "train_state.json").read_text())["metadata"]
-  (npz,) = state_dir.glob("train_state-*.npz")
-  z = np.load(npz)
+
+  from pcx import checkpoint
+  meta = checkpoint.read_train_state_metadata(state_dir)
+  z = checkpoint.read_train_state_arrays(state_dir)
   results = {}
   for a, name in enumerate(meta["targets"]):
     success = z["outputs/success"][a]  # [K, iterations]

@@ -281,7 +281,7 @@ def main(argv=None) -> int:
   history: dict[str, np.ndarray] = {}
   seconds: list[float] = []
   evaluations: list[dict[str, Any]] = []
-  if args.resume and (state_dir / checkpoint.TRAIN_STATE_MANIFEST).is_file():
+  if args.resume and checkpoint.has_train_state(state_dir):
     if checkpoint.read_train_state_metadata(state_dir).get("config") != meta["config"]:
       log(f"recipe_ants: error: {state_dir} was saved with another config")
       return 2
@@ -293,7 +293,7 @@ def main(argv=None) -> int:
     seconds = saved["curve"]["wall_s"][:done]
     evaluations = list(saved.get("evaluations", []))
     log(f"[recipe] resumed at update {done}")
-  elif (state_dir / checkpoint.TRAIN_STATE_MANIFEST).is_file():
+  elif checkpoint.has_train_state(state_dir):
     log(f"recipe_ants: error: {state_dir} exists (pass --resume, or another --run-dir)")
     return 2
   else:
