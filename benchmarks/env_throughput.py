@@ -23,6 +23,7 @@ import numpy as np
 from mujoco import rollout
 
 import envs
+from envs.base import FRAME_SKIP
 from pcx import _io
 
 
@@ -52,11 +53,16 @@ def time_random_rollout(game, step, batch: int, steps: int, reps: int):
   return compile_s, float(np.median(times)), state
 
 
+def frame_skip(game) -> int:
+  """Physics steps per env step: the game's own (`envs.base.Game.frame_skip`), else the original's 5 (toys)."""
+  return int(getattr(game, "frame_skip", FRAME_SKIP))
+
+
 def mjx_throughput(game, batch: int, steps: int, reps: int = 3) -> dict:
   compile_s, best, state = time_random_rollout(game, jax.vmap(game.step), batch, steps, reps)
   nonfinite = float(jnp.mean(state.info["nonfinite"]))
   return {"batch": batch, "steps": steps, "reps": reps, "compile_s": compile_s, "seconds": best,
-          "env_steps_per_s": batch * steps / best, "physics_steps_per_s": batch * steps * game.frame_skip / best,
+          "env_steps_per_s": batch * steps / best, "physics_steps_per_s": batch * steps * frame_skip(game) / best,
           "nonfinite_share_at_end": nonfinite}
 
 
@@ -69,13 +75,13 @@ def c_throughput(game, batch: int, steps: int, threads: int) -> dict:
   rng = np.random.default_rng(0)
   init = np.tile(state0, (batch, 1))
   low, high = model.actuator_ctrlrange[:, 0], model.actuator_ctrlrange[:, 1]
-  ctrl = np.repeat(rng.uniform(low, high, size=(batch, steps, model.nu)), game.frame_skip, axis=1)
+  ctrl = np.repeat(rng.uniform(low, high, size=(batch, steps, model.nu)), frame_skip(game), axis=1)
   rollout.rollout(model, datas, init[:threads], ctrl[:threads, :10])  # warm up the pool
   t0 = time.perf_counter()
   rollout.rollout(model, datas, init, ctrl)
   seconds = time.perf_counter() - t0
   return {"batch": batch, "steps": steps, "threads": threads, "seconds": seconds,
-          "env_steps_per_s": batch * steps / seconds, "physics_steps_per_s": batch * steps * game.frame_skip / seconds}
+          "env_steps_per_s": batch * steps / seconds, "physics_steps_per_s": batch * steps * frame_skip(game) / seconds}
 
 
 def _write(path: str, results: dict) -> None:

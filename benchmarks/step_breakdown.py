@@ -37,7 +37,7 @@ import jax.numpy as jnp
 import mujoco
 
 import envs
-from benchmarks.env_throughput import time_random_rollout
+from benchmarks.env_throughput import frame_skip, time_random_rollout
 from pcx import _io
 from pcx._io import device_info
 
@@ -82,10 +82,10 @@ def step_fn(game, variant: str):
   def physics(data, ctrl, rne: bool, unroll: bool):
     data = data.replace(ctrl=ctrl)
     if unroll:
-      for _ in range(game.frame_skip):
+      for _ in range(frame_skip(game)):
         data = mjx.step(game.model, data)
     else:
-      data = jax.lax.fori_loop(0, game.frame_skip, lambda _, d: mjx.step(game.model, d), data)
+      data = jax.lax.fori_loop(0, frame_skip(game), lambda _, d: mjx.step(game.model, d), data)
     return mjx.rne_postconstraint(game.model, data) if rne else data
 
   if variant in ("physics", "physics+rne"):
@@ -120,7 +120,7 @@ def time_variant(game, variant: str, batch: int, steps: int, reps: int) -> dict:
   nonfinite = float(jnp.mean(~jnp.all(jnp.isfinite(q), axis=-1) | state.info["nonfinite"]))
   return {"variant": variant, "batch": batch, "steps": steps, "reps": reps, "compile_s": compile_s,
           "seconds": seconds, "env_step_us": seconds / steps * 1e6,
-          "physics_steps_per_s": batch * steps * game.frame_skip / seconds, "nonfinite_share": nonfinite}
+          "physics_steps_per_s": batch * steps * frame_skip(game) / seconds, "nonfinite_share": nonfinite}
 
 
 def variants_of(game, names, latency_batch):
