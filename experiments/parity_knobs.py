@@ -1,7 +1,7 @@
 """Knob-flip diagnosis of the parity gaps (issue 15, part 3): which of our on-purpose physics changes moves a zoo
 agent's results in MuJoCo C away from the reference of the original physics.
 
-    python experiments/parity_knobs.py --env run-to-goal-ants --agent zoo:run-to-goal-ants/original/1 \
+    python -m experiments.parity_knobs --env run-to-goal-ants --agent zoo:run-to-goal-ants/original/1 \
         --opponent still --games 64 --variants ref ref+euler ref+newton ours ours+rk4
 
 Every variant is one MuJoCo C model played with the original's rules in numpy (`envs.reference.ReferenceGame`,
@@ -41,11 +41,9 @@ import platform
 import sys
 import time
 
-sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
+from pcx import _cli, _io
 
-from pcx import _cli
-
-PROG = "python experiments/parity_knobs.py"
+PROG = "python -m experiments.parity_knobs"
 DEFAULT_OUT = pathlib.Path(__file__).resolve().parent / "results" / "parity"
 
 
@@ -295,9 +293,9 @@ def main(argv=None) -> int:
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     path = out / f"mjx-cost-{args.env}.json"
-    path.write_text(json.dumps({"env": args.env, "rows": rows, "device": {
+    _io.write_json(path, {"env": args.env, "rows": rows, "device": {
         "jax": jax.devices()[0].device_kind, "platform": platform.platform(), "cpus": __import__("os").cpu_count(),
-        "load_average": __import__("os").getloadavg()}}, indent=1) + "\n")
+        "load_average": __import__("os").getloadavg()}})
     return 0
   try:
     source = reference.checkout_dir(args.source)
@@ -339,7 +337,7 @@ def main(argv=None) -> int:
     print(f"{variant:28s} games {args.games} W/T/L {row['wins']}/{row['ties']}/{row['losses']} falls {falls} "
           f"({100 * falls / args.games:.0f}%, CI {row['fall_ci95']}) len {row['mean_length']:.0f} "
           f"{row['seconds']} s", file=sys.stderr, flush=True)
-    path.write_text(json.dumps(result, indent=1, default=float) + "\n")
+    _io.write_json(path, result)
   return 0
 
 
