@@ -35,6 +35,12 @@ def write_bytes(path: str | os.PathLike, data: bytes) -> None:
     with contextlib.suppress(FileNotFoundError):
       os.unlink(tmp)
     raise
+  with contextlib.suppress(OSError):  # make the rename durable; not every filesystem allows this
+    dir_fd = os.open(path.parent, os.O_RDONLY)
+    try:
+      os.fsync(dir_fd)
+    finally:
+      os.close(dir_fd)
 
 
 def write_text(path: str | os.PathLike, text: str) -> None:

@@ -51,7 +51,6 @@ import math
 import os
 import pathlib
 import reprlib
-import tempfile
 import zipfile
 from collections.abc import Mapping
 from typing import Any
@@ -60,6 +59,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from pcx import _io
 from pcx.policies import Policy, policy_from_spec
 
 AGENT_FORMAT = "pcx-agent"
@@ -172,27 +172,6 @@ def _one_line(e: BaseException, limit: int = 300, with_type: bool = True) -> str
 
 
 # ---- files -------------------------------------------------------------------------------------------------
-def _atomic_write_bytes(path: pathlib.Path, data: bytes) -> None:
-  """Writes `data` to `path` via a temp file in the same folder, fsync and `os.replace`."""
-  fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-  try:
-    with os.fdopen(fd, "wb") as f:
-      f.write(data)
-      f.flush()
-      os.fsync(f.fileno())
-    os.replace(tmp, path)
-  except BaseException:
-    with contextlib.suppress(FileNotFoundError):
-      os.unlink(tmp)
-    raise
-  with contextlib.suppress(OSError):  # make the rename durable; not every filesystem allows this
-    dir_fd = os.open(path.parent, os.O_RDONLY)
-    try:
-      os.fsync(dir_fd)
-    finally:
-      os.close(dir_fd)
-
-
 def _npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
   buf = io.BytesIO()
   np.savez(buf, **arrays)
@@ -215,8 +194,8 @@ def _write_pair(folder: pathlib.Path, data_file: str, manifest_file: str, arrays
     data_file = f"{stem}-{digest[:16]}.npz"
   manifest = {**manifest, "params_file": data_file, "params_sha256": digest}
   text = json.dumps(manifest, indent=2, sort_keys=True, allow_nan=False) + "\n"
-  _atomic_write_bytes(folder / data_file, data)
-  _atomic_write_bytes(folder / manifest_file, text.encode())
+  _io.write_bytes(folder / data_file, data)
+  _io.write_bytes(folder / manifest_file, text.encode())
   if content_named:
     stale = [p for p in folder.glob(f"{stem}*.npz") if p.name != data_file]
     stale += list(folder.glob(f".{stem}*.tmp")) + list(folder.glob(f".{manifest_file}.*.tmp"))
