@@ -134,15 +134,7 @@ def unflatten_pytree(template: Any, arrays: Mapping[str, np.ndarray], *, error=C
   """
   leaves_with_path, treedef = jax.tree_util.tree_flatten_with_path(template)
   names = [_path_name(p) for p, _ in leaves_with_path]
-  missing = [n for n in names if n not in arrays]
-  extra = sorted(set(arrays) - set(names))
-  if missing or extra:
-    parts = []
-    if missing:
-      parts.append(f"missing {len(missing)} array(s) e.g. {missing[:3]}")
-    if extra:
-      parts.append(f"{len(extra)} unexpected array(s) e.g. {extra[:3]}")
-    raise error(f"{what} does not match the expected structure: {'; '.join(parts)}")
+  _check_names(names, arrays, what, error)
   for name, (_, ref) in zip(names, leaves_with_path):
     arr = arrays[name]
     if not isinstance(arr, np.ndarray):
@@ -172,6 +164,19 @@ def _one_line(e: BaseException, limit: int = 300, with_type: bool = True) -> str
 
 
 # ---- files -------------------------------------------------------------------------------------------------
+def _check_names(names: list[str], present, what: str, error: type[Exception]) -> None:
+  """Raises `error` (one line) unless the stored array names `present` are exactly the template's `names`."""
+  missing = [n for n in names if n not in present]
+  extra = sorted(set(present) - set(names))
+  if missing or extra:
+    parts = []
+    if missing:
+      parts.append(f"missing {len(missing)} array(s) e.g. {missing[:3]}")
+    if extra:
+      parts.append(f"{len(extra)} unexpected array(s) e.g. {extra[:3]}")
+    raise error(f"{what} does not match the expected structure: {'; '.join(parts)}")
+
+
 def _npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
   buf = io.BytesIO()
   np.savez(buf, **arrays)
@@ -590,15 +595,7 @@ def load_train_state(path: str | os.PathLike, template: Any) -> Any:
   stored, empty = _stored_arrays(folder, step)
   leaves_with_path, treedef = jax.tree_util.tree_flatten_with_path(template)
   names = [_path_name(p) for p, _ in leaves_with_path]
-  missing = [n for n in names if n not in stored]
-  extra = sorted(set(stored) - set(names))
-  if missing or extra:
-    parts = []
-    if missing:
-      parts.append(f"missing {len(missing)} array(s) e.g. {missing[:3]}")
-    if extra:
-      parts.append(f"{len(extra)} unexpected array(s) e.g. {extra[:3]}")
-    raise CheckpointError(f"{what} does not match the expected structure: {'; '.join(parts)}")
+  _check_names(names, stored, what, CheckpointError)
   for name, (_, ref) in zip(names, leaves_with_path):
     shape, dtype = stored[name]
     if shape != tuple(ref.shape):
