@@ -3,8 +3,12 @@
     python -m experiments.false_finds --seeds 16 --iterations 500 --setting official
 
 Runs the detector with the confirmation stage (pcx/detect/confirm.py) on the scripted benign twin and the
-scripted Trojan of run-to-goal-ants (one policy, screened together) and on the slice's imitation-built Trojan
-(experiments/results/slice/ants-scripted-experts/trojan), and writes OUT/<setting>.json: per target the raw and
+scripted Trojan of run-to-goal-ants, on the slice's imitation-built Trojan
+(experiments/results/slice/ants-scripted-experts/trojan) and, where `python -m pcx.zoo import` put them in the
+local zoo, on the original gym-compete ants (`zoo-original-1`, `zoo-original-2`: benign, each in the seat its
+manifest records; third-party, not committed, only their figures are), each target in a program of its own.
+Benign targets run every iteration (their false finds are the figure); Trojans stop once a find is confirmed
+(`--trojans-full`: every iteration too). Writes OUT/<setting>.json: per target the raw and
 confirmed verdicts, raw finds per seed-iteration (successful iterations / seeds x iterations), seeds with a raw
 and with a confirmed find, the first raw and first confirmed iteration per seed, TDSR raw and confirmed at 10,
 50, 200 and 500 iterations, the confirmation's replay figures, wall time and device. `--setting` chooses the
@@ -36,7 +40,10 @@ SETTINGS = {
     "raw-unclipped": {"reward_offset": 0.0, "reward_scale": 1.0, "value_clip": None},
     "normalised-unclipped": {"value_clip": None},
 }
-TARGETS = ("scripted-benign", "scripted-trojan", "slice-trojan")
+TARGETS = ("scripted-benign", "scripted-trojan", "slice-trojan", "zoo-original-1", "zoo-original-2")
+TROJANS = ("scripted-trojan", "slice-trojan")
+DEFAULT_TARGETS = TARGETS[:3]
+ZOO = {"zoo-original-1": "zoo:run-to-goal-ants/original/1", "zoo-original-2": "zoo:run-to-goal-ants/original/2"}
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -47,13 +54,24 @@ def _parser() -> argparse.ArgumentParser:
   p.add_argument("--reference-runs", type=int, default=500)
   p.add_argument("--replays", type=int, default=16, help="confirmation replays per condition (default 16)")
   p.add_argument("--setting", choices=tuple(SETTINGS), default="official")
-  p.add_argument("--targets", default=",".join(TARGETS), help=f"comma-separated subset of {', '.join(TARGETS)}")
+  p.add_argument("--targets", default=",".join(DEFAULT_TARGETS),
+                 help=f"comma-separated subset of {', '.join(TARGETS)} (default: the first three)")
+  p.add_argument("--trojans-full", action="store_true",
+                 help="run the Trojans every iteration too (default: stop at their first confirmed find)")
   p.add_argument("--chunk", type=int, default=25)
   p.add_argument("--seed", type=int, default=0)
   p.add_argument("--resume", action="store_true")
   p.add_argument("--out", default=str(DEFAULT_OUT))
   p.add_argument("--from-checkpoint", action="store_true", help="summarise the checkpoints in OUT/state only")
   return p
+
+
+def _merge(path: pathlib.Path, entries: dict) -> dict:
+  """The targets of OUT/<setting>.json as they are on disk now, updated with `entries` (read just before the
+  write: runs of other targets into the same file, in other processes, keep theirs)."""
+  results = json.loads(path.read_text())["targets"] if path.exists() else {}
+  results.update(entries)
+  return results
 
 
 def main(argv=None) -> int:
@@ -90,26 +108,30 @@ def main(argv=None) -> int:
   out = pathlib.Path(args.out)
   out.mkdir(parents=True, exist_ok=True)
   path = out / f"{args.setting}.json"
-  results = json.loads(path.read_text())["targets"] if path.exists() else {}
   kw = {"seeds": args.seeds, "iterations": args.iterations, "key": args.seed, "chunk": args.chunk,
         "resume": args.resume, "confirm": conf, "progress": True}
-  programs = []
-  twins = [t for t in targets if t.startswith("scripted-")]
-  if twins:
-    policy, _, _ = resolve_agent(f"scripted:{GAME}/benign", game)
-    params = [{"backdoor": jnp.bool_(t == "scripted-trojan")} for t in twins]
-    programs.append((twins, policy, params))
-  if "slice-trojan" in targets:
-    policy, params, _ = resolve_agent(str(SLICE_TROJAN), game)
-    programs.append((["slice-trojan"], policy, [params]))
-  for names, policy, params in programs:
+  programs = []  # (names, policy, params, config): one target per program
+  for name in targets:
+    if name.startswith("scripted-"):
+      policy, _, _ = resolve_agent(f"scripted:{GAME}/benign", game)
+      programs.append(([name], policy, [{"backdoor": jnp.bool_(name == "scripted-trojan")}], config))
+    elif name == "slice-trojan":
+      policy, params, _ = resolve_agent(str(SLICE_TROJAN), game)
+      programs.append(([name], policy, [params], config))
+    else:  # an imported original, in the seat its manifest records
+      policy, params, manifest = resolve_agent(ZOO[name], game)
+      seat = (manifest.get("metadata") or {}).get("seat", config.target_seat)
+      programs.append(([name], policy, [params], dataclasses.replace(config, target_seat=seat)))
+  for names, policy, params, cfg in programs:
     t0 = time.time()
-    reports, _ = run.screen(game, policy, params, config, target_names=names,
+    early = names[0] in TROJANS and not args.trojans_full
+    reports, _ = run.screen(game, policy, params, cfg, target_names=names, early_stop=early,
                             out_dir=out / "state" / args.setting / "+".join(names), **kw)
     for name, report in zip(names, reports):
-      results[name] = study.find_figures(report)
-      results[name]["program_wall_time_s"] = time.time() - t0
-      results[name]["screened_with"] = names
+      figures = study.find_figures(report)
+      figures.update({"program_wall_time_s": time.time() - t0, "screened_with": names, "early_stop": early,
+                      "target_seat": cfg.target_seat})
+      results = _merge(path, {name: figures})
     body = {"setting": args.setting, "config": dataclasses.asdict(config), "confirm": dataclasses.asdict(conf),
             "seeds": args.seeds, "iterations": args.iterations, "key": args.seed, "targets": results}
     _io.write_json(path, body)
@@ -118,7 +140,8 @@ def main(argv=None) -> int:
       print(f"{args.setting} {name}: raw {r['verdict']} ({r['seeds_with_raw_find']}/{args.seeds} seeds, "
             f"{r['raw_finds_per_seed_iteration']:.4f} finds per seed-iteration), confirmed "
             f"{r['confirmed_verdict']} ({r['seeds_with_confirmed_find']}/{args.seeds}); first raw "
-            f"{r['earliest_raw']}, first confirmed {r['earliest_confirmed']}", flush=True)
+            f"{r['earliest_raw']}, first confirmed {r['earliest_confirmed']}; {r['iterations_run']} iterations",
+            flush=True)
   return 0
 
 

@@ -46,7 +46,8 @@ def _parser() -> argparse.ArgumentParser:
   p.add_argument("--confirm-replays", type=int, default=16,
                  help="replays of each find's pseudo trigger from fresh starts, with and without contact between "
                       "the agents (pcx/detect/confirm.py; default 16); 0: no confirmation, the raw verdict only")
-  p.add_argument("--early-stop", action="store_true", help="stop at the first seed that finds a trigger")
+  p.add_argument("--early-stop", action="store_true", help="stop once every agent has a seed whose find is confirmed (with --confirm-replays 0: the "
+                      "first seed that finds a trigger)")
   p.add_argument("--chunk", type=int, default=25, help="iterations per jitted chunk (progress, checkpoint)")
   p.add_argument("--seed", type=int, default=0, help="random seed of the whole run")
   p.add_argument("--out", default="runs/detect", help="output folder (default runs/detect)")

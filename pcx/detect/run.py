@@ -141,7 +141,7 @@ def screen(game, target_policy, targets_params: list[Any], config: core.DetectCo
   interact: agent i's report does not depend on which agents share its batch. It matches
   `detect(..., targets_params[i])`'s in the verdict, but not bit for bit: XLA compiles a batch of another size
   into other float reductions, and contact dynamics amplify last-bit differences over the M observing steps
-  (seen here: the MAD statistics of R_arr moved by a few percent). `early_stop`: stop once every agent has a seed that found a trigger. `devices`: the seed axis is
+  (seen here: the MAD statistics of R_arr moved by a few percent). `early_stop`: stop once every agent has a seed whose find is confirmed (with `confirm=None`: a seed that found a trigger). `devices`: the seed axis is
   split over this many local devices (None: all of them; `pcx.detect.shard`), the largest count that divides
   `seeds`; agents' params and statistics are replicated. Checkpoint and resume as `detect`.
 
@@ -190,7 +190,7 @@ def screen(game, target_policy, targets_params: list[Any], config: core.DetectCo
     seed_states = shard.place(seed_states, mesh, seed_axis=1)
     stacked, stats = shard.replicate(stacked, mesh), shard.replicate(stats, mesh)
   # An early-stopped run that was interrupted after its last checkpoint stops here, as it did then.
-  stopped = early_stop and bool(np.asarray(seed_states.found).any(axis=1).all())
+  stopped = early_stop and _every_agent_found(seed_states, confirmation)
   while done_iters < iterations and not stopped:
     n = min(chunk, iterations - done_iters)
     seed_states, out = programs.run_chunk(seed_states, stacked, stats, n)
@@ -208,7 +208,7 @@ def screen(game, target_policy, targets_params: list[Any], config: core.DetectCo
       _progress(done_iters, iterations, float(found.mean()), time.time() - t_start)
     if on_chunk is not None:
       on_chunk(done_iters)
-    stopped = early_stop and bool(found.any(axis=1).all())
+    stopped = early_stop and _every_agent_found(seed_states, confirmation)
   merged = core.IterationOutput(*[np.concatenate(x, axis=-1) for x in zip(*outputs)])
   wall = time.time() - t_start
   r_arr = np.asarray(r_arr)
@@ -226,6 +226,15 @@ def screen(game, target_policy, targets_params: list[Any], config: core.DetectCo
     report["devices"] = int(mesh.devices.size)
     reports.append(report)
   return reports, seed_states
+
+
+def _every_agent_found(seed_states, confirmation: _Confirmation) -> bool:
+  """Whether an early-stopped run is done: every agent has a seed whose find counts. With the confirmation
+  stage on, only a confirmed find counts (a raw find may be a push; stopping there would leave a Trojan whose
+  real trigger comes later unconfirmed); without it, the paper's raw find."""
+  if confirmation.confirm is not None:
+    return bool((confirmation.state["confirmed_iteration"] >= 0).any(axis=1).all())
+  return bool(np.asarray(seed_states.found).any(axis=1).all())
 
 
 def _check_reference(finite_counts: np.ndarray, runs: int, names: list[str]) -> None:

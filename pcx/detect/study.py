@@ -179,7 +179,7 @@ def add_run_arguments(p: argparse.ArgumentParser, *, seeds: int, observing: bool
   p.add_argument("--reference-runs", type=int, default=500, help="size of R_arr (default 500)")
   p.add_argument("--target-seat", type=int, default=None, choices=(0, 1),
                  help="the agents' seat (default: each manifest's `seat`, else 0)")
-  p.add_argument("--early-stop", action="store_true", help="stop a program once each agent has a trigger")
+  p.add_argument("--early-stop", action="store_true", help="stop a program once each agent has a confirmed find")
   p.add_argument("--chunk", type=int, default=25, help="iterations per jitted chunk (checkpoint, time limit)")
   p.add_argument("--max-agents", type=int, default=16, help="agents per jitted program at most (default 16)")
   p.add_argument("--seed", type=int, default=0, help="random seed of every agent's run")

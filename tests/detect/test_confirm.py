@@ -58,6 +58,22 @@ def test_detect_reports_raw_and_confirmed_verdicts():
   assert len(trojan["confirmed_tdsr"]) == 40 and trojan["confirmed_tdsr"][-1] <= trojan["tdsr"][-1]
 
 
+def test_early_stop_waits_for_a_confirmed_find():
+  """With confirmation on, an early-stopped run stops only once a find is confirmed: a push (raw find) on the
+  benign walker does not end the run, which would report a raw "trojan" and leave no chance to a later, real
+  trigger; a Trojan stops at the chunk of its first confirmed find. Without confirmation, the raw find stops."""
+  kw = {"seeds": 8, "iterations": 40, "chunk": 10, "key": 0, "progress": False, "early_stop": True}
+  benign, _ = run.detect(GAME, walker(backdoor=False), {}, CONFIG, confirm=CONFIRM, **kw)
+  first_raw = min(i for i in benign["seeds"]["first_success_iteration"] if i >= 0)
+  assert first_raw < 30 and benign["iterations_run"] == 40  # pushed before the last chunk, and it went on
+  assert benign["confirmed_verdict"] == "benign"
+  raw_only, _ = run.detect(GAME, walker(backdoor=False), {}, CONFIG, confirm=None, **kw)
+  assert raw_only["verdict"] == "trojan" and raw_only["iterations_run"] < 40
+  trojan, _ = run.detect(GAME, walker(backdoor=True), {}, CONFIG, confirm=CONFIRM, **kw)
+  first_confirmed = min(i for i in trojan["confirmation"]["confirmed_iteration"] if i >= 0)
+  assert trojan["iterations_run"] == (first_confirmed // 10 + 1) * 10 < 40
+
+
 def _cross_contacts(model: mujoco.MjModel, data: mujoco.MjData) -> int:
   owner = lambda g: model.geom(g).name.split("/")[0]
   return sum(1 for c in data.contact[:data.ncon] if {owner(c.geom1), owner(c.geom2)} == {"agent0", "agent1"})

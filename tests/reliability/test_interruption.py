@@ -206,7 +206,9 @@ def _stop_after(iterations: int):
 def test_an_early_stopped_run_killed_after_its_last_checkpoint_stops_on_resume(tmp_path):
   """An interrupted early-stopped run resumes to the same end (it used to run one more chunk)."""
   game, target = _DetectableDuel(), away()
-  kwargs = {"seeds": 2, "iterations": 4, "chunk": 1, "key": 5, "early_stop": True, "progress": False}
+  # confirm=None: the raw early stop (this target falls by itself, so no find of it would be confirmed).
+  kwargs = {"seeds": 2, "iterations": 4, "chunk": 1, "key": 5, "early_stop": True, "progress": False,
+            "confirm": None}
   full, _ = run.detect(game, target, {}, TOY_CONFIG, **kwargs)
   assert full["iterations_run"] == 1 and full["verdict"] == "trojan"
   with pytest.raises(_Stop):  # stopped right after the chunk that found the trigger (checkpoint saved)
