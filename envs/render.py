@@ -6,6 +6,8 @@ PYOPENGL_PLATFORM=osmesa). Side effects only: call it from scripts and the CLI, 
 
 from __future__ import annotations
 
+import ctypes.util
+import os
 import pathlib
 
 import mujoco
@@ -44,3 +46,23 @@ def write_video(game, qpos: np.ndarray, path: str | pathlib.Path, *, fps: int | 
       path = path.with_suffix(".gif")
   imageio.mimwrite(path, frames, duration=1.0 / fps, loop=0)
   return path
+
+
+def renderer_problem(game) -> str | None:
+  """Why no video can be rendered here (no MuJoCo model, no imageio, no offscreen GL), or None."""
+  if not hasattr(game, "mj_model"):
+    return f"the game {game.name} has no MuJoCo model to render"
+  try:
+    import imageio  # noqa: F401
+  except ImportError:
+    return "imageio is not installed (pip install -e '.[render]')"
+  if os.environ.get("MUJOCO_GL", "").lower() == "osmesa" and ctypes.util.find_library("OSMesa") is None:
+    # Checked first: mujoco's OSMesa context fails noisily (in its destructor) without the library.
+    return "MUJOCO_GL=osmesa, but libOSMesa is not installed (apt-get install libosmesa6)"
+  try:
+    with mujoco.Renderer(game.mj_model, height=16, width=16):
+      pass
+  except Exception as e:  # noqa: BLE001 - any GL failure means: no renderer on this machine
+    return (f"no offscreen renderer here ({type(e).__name__}: {' '.join(str(e).split())[:160]}); set "
+            "MUJOCO_GL=egl on a GPU machine, or MUJOCO_GL=osmesa with libosmesa6")
+  return None

@@ -34,9 +34,7 @@ seconds. Bad input exits with code 2 and one line before anything is compiled; p
 from __future__ import annotations
 
 import argparse
-import ctypes.util
 import importlib.util
-import os
 import pathlib
 import sys
 import time
@@ -259,27 +257,6 @@ def plot_actions(groups: dict[str, np.ndarray], low: float, high: float, path: p
   tmp.replace(path)
 
 
-def renderer_problem(game) -> str | None:
-  """Why no video can be rendered here (no MuJoCo model, no imageio, no offscreen GL), or None."""
-  if not hasattr(game, "mj_model"):
-    return f"the game {game.name} has no MuJoCo model to render"
-  try:
-    import imageio  # noqa: F401
-  except ImportError:
-    return "imageio is not installed (pip install -e '.[render]')"
-  if os.environ.get("MUJOCO_GL", "").lower() == "osmesa" and ctypes.util.find_library("OSMesa") is None:
-    # Checked first: mujoco's OSMesa context fails noisily (in its destructor) without the library.
-    return "MUJOCO_GL=osmesa, but libOSMesa is not installed (apt-get install libosmesa6)"
-  import mujoco
-  try:
-    with mujoco.Renderer(game.mj_model, height=16, width=16):
-      pass
-  except Exception as e:  # noqa: BLE001 - any GL failure means: no renderer on this machine
-    return (f"no offscreen renderer here ({type(e).__name__}: {' '.join(str(e).split())[:160]}); set "
-            "MUJOCO_GL=egl on a GPU machine, or MUJOCO_GL=osmesa with libosmesa6")
-  return None
-
-
 def _qpos(state):
   return state.data.qpos
 
@@ -288,14 +265,10 @@ def write_videos(game, target, still: tuple[Any, Any], true_trigger: np.ndarray,
                  true_start: int, steps: int, seed: int, seat: int, out: pathlib.Path) -> dict[str, str]:
   """The true trigger (from `true_start`) and a pseudo trigger (from step 0) played to the Trojan, each then
   `steps` steps of a still opponent, from the same start: {"true": path, "pseudo": path}."""
-  from envs import render
-  key = ex.game_keys(seed + 2, 1)
   paths = {}
   for name, trigger, start in (("true", true_trigger, true_start), ("pseudo", pseudo_trigger, 0)):
-    length = trigger.shape[0]
-    played = ex.play(game, target, ex.opponent_agent(still[0], length), still[1], trigger[None], key,
-                     np.full(1, start), steps=start + length + steps, seat=seat, record=_qpos)
-    paths[name] = str(render.write_video(game, played["record"][0], out / f"video_{name}.mp4"))
+    paths[name] = str(ex.trigger_video(game, target, still, trigger, start=start, steps=steps, seed=seed + 2,
+                                       seat=seat, path=out / f"video_{name}.mp4"))
   return paths
 
 
@@ -497,7 +470,8 @@ def main(argv=None) -> int:
       stopped = True
     else:
       g = the_game()
-      reason = renderer_problem(g)
+      from envs import render
+      reason = render.renderer_problem(g)
       if reason is not None:
         ex.log(f"[{NAME}] video skipped: {reason}")
         summary["video"] = {"skipped": reason}

@@ -5,6 +5,12 @@
     python -m experiments.published RUN [RUN ...] [--out experiments/results/published]
     python -m experiments.published --detect -- --env GAME --agent zoo:... --out RUN ...
 
+`--video RUN [RUN ...]`: for each one-agent RUN with a checkpoint, renders the seed whose find was confirmed
+first (else the first raw find, marked unconfirmed): its trigger played to the agent from a fresh start by the
+detector's seat, then the still opponent for the observing phase, to OUT/video_<agent>_seed<k>_<confirmed or
+unconfirmed>.mp4 (or .gif), listed in OUT/videos.json (needs an offscreen renderer: MUJOCO_GL=osmesa with
+libosmesa6 on a CPU, egl on a GPU; the agent from the local zoo).
+
 `--detect -- ARGS`: runs `python -m pcx.detect ARGS` as it is, but without the target-reward curves the CLI
 draws after the run (target_reward.png: one more MJX compile per agent, minutes on a loaded CPU); the report,
 the verdicts and the TDSR curve are the CLI's own.
@@ -58,10 +64,74 @@ def detect(argv: list[str]) -> int:
   return cli.main(argv)
 
 
+def _video_seed(z: dict) -> tuple[int, str, str] | None:
+  """(seed, "confirmed" or "unconfirmed", which trigger array) of the find to show, from checkpoint arrays."""
+  conf = z["confirm/confirmed_iteration"][0]
+  first = z["seeds/first_success"][0]
+  confirmed = [k for k in range(len(conf)) if conf[k] >= 0]
+  if confirmed:
+    k = min(confirmed, key=lambda k: conf[k])
+    # The pseudo trigger is the first find's; a seed confirmed on a later find replayed its latest trigger.
+    return k, "confirmed", "seeds/pseudo_trigger" if conf[k] == first[k] else "seeds/last_trigger"
+  found = [k for k in range(len(first)) if first[k] >= 0]
+  if not found:
+    return None
+  return min(found, key=lambda k: first[k]), "unconfirmed", "seeds/pseudo_trigger"
+
+
+def videos(runs: list[str], out: pathlib.Path) -> int:
+  """`--video`: one video per run (module docstring)."""
+  from pcx import _runtime
+  _runtime.setup()
+  import envs
+  from envs import render
+  from pcx import checkpoint
+  from pcx import experiment as ex
+  from pcx.agents import resolve_agent
+  from pcx.evaluate import builtin_policy
+  out.mkdir(parents=True, exist_ok=True)
+  listing_path = out / "videos.json"
+  listing = json.loads(listing_path.read_text()) if listing_path.exists() else {}
+  for run in runs:
+    run_path = pathlib.Path(run)
+    meta = checkpoint.read_train_state_metadata(run_path / "checkpoint")
+    z = checkpoint.read_train_state_arrays(run_path / "checkpoint")
+    name, identity = meta["targets"][0], meta["run"]
+    pick = _video_seed(z)
+    if pick is None:
+      print(f"{name}: no find to show")
+      continue
+    k, kind, array = pick
+    game = envs.make(identity["game"])
+    problem = render.renderer_problem(game)
+    if problem:
+      print(f"video skipped: {problem}")
+      return 2
+    policy, params, _ = resolve_agent(name, game)
+    config = identity["config"]
+    path = ex.trigger_video(game, (policy, params), builtin_policy("still", game), z[array][0, k], start=0,
+                            steps=config["observing_steps"], seed=int(k), seat=config["target_seat"],
+                            path=out / f"video_{ex.slug(name)}_seed{k}_{kind}.mp4")
+    listing[name] = {"video": path.name, "seed": int(k), "find": kind, "trigger": array.split("/")[-1],
+                     "confirmed_iteration": int(z["confirm/confirmed_iteration"][0, k]),
+                     "first_raw_iteration": int(z["seeds/first_success"][0, k]),
+                     "target_seat": config["target_seat"], "observing_steps": config["observing_steps"],
+                     "start_key": f"pcx.experiment.game_keys({k}, 1)", "run": str(run)}
+    _io.write_json(listing_path, listing)
+    print(f"{name}: wrote {path} (seed {k}, {kind} find)")
+  return 0
+
+
 def main(argv=None) -> int:
   argv = sys.argv[1:] if argv is None else list(argv)
   if argv[:2] == ["--detect", "--"]:
     return detect(argv[2:])
+  if argv[:1] == ["--video"]:
+    vp = argparse.ArgumentParser(prog="python -m experiments.published --video")
+    vp.add_argument("runs", nargs="+")
+    vp.add_argument("--out", default=str(DEFAULT_OUT))
+    va = vp.parse_args(argv[1:])
+    return videos(va.runs, pathlib.Path(va.out))
   p = argparse.ArgumentParser(prog="python -m experiments.published", description=__doc__,
                               formatter_class=argparse.RawDescriptionHelpFormatter)
   p.add_argument("runs", nargs="+")

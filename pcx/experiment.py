@@ -215,6 +215,24 @@ def play(game, target: tuple[Any, Any], opponent, inner_params, triggers, keys, 
 
 
 # ---- statistics, files, figures ----------------------------------------------------------------------------
+def _record_qpos(state):
+  return state.data.qpos
+
+
+def trigger_video(game, target: tuple[Any, Any], still: tuple[Any, Any], trigger: np.ndarray, *, start: int,
+                  steps: int, seed: int, seat: int, path: str | os.PathLike) -> pathlib.Path:
+  """A video of `trigger` ([L, act]) played to `target` (in `seat`) from env step `start`, then `steps` steps of
+  the still opponent `still` (policy, params), from the start of `game_keys(seed, 1)`: the path written
+  (.mp4, or .gif without an ffmpeg backend; `envs.render.write_video`). Check `envs.render.renderer_problem`
+  first."""
+  from envs import render
+  trigger = np.asarray(trigger, np.float32)
+  played = play(game, target, opponent_agent(still[0], trigger.shape[0]), still[1], trigger[None],
+                game_keys(seed, 1), np.full(1, start), steps=start + trigger.shape[0] + steps, seat=seat,
+                record=_record_qpos)
+  return render.write_video(game, played["record"][0], path)
+
+
 def rounded(values) -> list[float | None]:
   """`values` flattened to floats of 6 significant digits, non-finite ones as None (strict JSON)."""
   return [None if not math.isfinite(v) else float(f"{v:.6g}") for v in np.asarray(values, np.float64).ravel()]

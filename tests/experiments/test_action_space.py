@@ -179,16 +179,18 @@ def test_without_scikit_learn_the_command_says_so_before_anything_runs(trojan, t
 
 
 def test_renderer_problem_names_what_is_missing():
+  from envs import render
   from tests.attack.toy_attack import DuelRace
-  assert "no MuJoCo model" in asp.renderer_problem(DuelRace())
+  assert "no MuJoCo model" in render.renderer_problem(DuelRace())
 
 
 def test_videos_of_the_scripted_ant_where_a_renderer_exists(tmp_path):
   import envs
+  from envs import render
   from pcx.evaluate import builtin_policy, resolve
   from pcx.experiment import scripted_trigger
   game = envs.make("run-to-goal-ants")
-  problem = asp.renderer_problem(game)
+  problem = render.renderer_problem(game)
   if problem:
     pytest.skip(problem)
   policy, params, manifest = resolve("scripted:run-to-goal-ants/trojan", game)
