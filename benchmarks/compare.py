@@ -1,11 +1,14 @@
 """pcx against the paper's stack: PolicyCleanse seed-iterations/s of pcx and of the SB3 peer, for the same game.
 
+`--physics c` times pcx with its games' physics in MuJoCo C (envs/c_physics.py), the peer's engine; the
+default is MJX. The JSON records the backend and the load average at the start and the end (a shared CPU).
+
 For each number of seeds K:
   - pcx: `jit(vmap(run_chunk))` over K seeds (as benchmarks/detect_throughput.py), timed after compilation;
   - the peer (benchmarks/peer_sb3.py: MuJoCo C + stable-baselines3 PPO, one process per seed), run in a
     subprocess with min(K, CPU cores) processes; for K beyond the cores its throughput is extrapolated linearly
     (wall time grows as K / cores at the throughput measured with one seed per core; the JSON says so);
-  - raw MJX env throughput at batch K (`env_throughput.mjx_throughput`, N + M steps a scan), and pcx's share of it;
+  - raw env throughput at batch K (`env_throughput.mjx_throughput`, N + M steps a scan), and pcx's share of it;
   - where pcx's iteration goes, from separately jitted pieces at batch K: the env step scan alone (physics with
     observations and rewards), the detector and target policy forwards alone (a scan of N + M steps on
     loop-carried observations), the rollout (`det.rollout`: env + policies + pcx's alive masking), and the PPO
@@ -41,7 +44,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import envs
-from pcx import _io, policies, rollout
+from pcx import _cli, _io, policies, rollout
 from pcx._io import device_info
 from pcx.agents import resolve_agent
 from pcx.detect import anomaly, core
@@ -188,6 +191,7 @@ def main(argv=None):
   p.add_argument("--deadline-s", type=float, default=None,
                  help="start no new K (nor breakdown) after this many seconds from the start; skips are listed")
   p.add_argument("--out", default=str(pathlib.Path(__file__).parent / "results" / "compare.json"))
+  _cli.add_physics_argument(p)
   args = p.parse_args(argv)
   t_start = time.perf_counter()
   _runtime.enable_compilation_cache()
@@ -197,7 +201,8 @@ def main(argv=None):
   out_path.parent.mkdir(parents=True, exist_ok=True)
   results = {
       "device": device_info(), "cpu_pinned_for_pcx": PINNED, "cpus_for_peer": cores, "env": args.env,
-      "agent": args.agent,
+      "agent": args.agent, "physics": args.physics,
+      "load_average_at_start": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
       "config": {"performing_steps": args.performing_steps, "observing_steps": args.observing_steps,
                  "threshold": args.threshold, "pcx_iterations_per_chunk": args.iterations, "reps": args.reps,
                  "peer_iterations": args.peer_iterations},
@@ -229,7 +234,7 @@ def main(argv=None):
     peer_by_processes = {r["processes"]: r for r in peer["runs"]}
     _io.write_json(out_path, results)
 
-  game = envs.make(args.env)
+  game = envs.make(args.env, args.physics)
   target_policy, target_params, _ = resolve_agent(args.agent, game)
   config = core.DetectConfig(performing_steps=args.performing_steps, observing_steps=args.observing_steps)
   det = core.make_detector(game, target_policy, config)
@@ -275,7 +280,7 @@ def main(argv=None):
     results["runs"].append(run)
     results["runs"].sort(key=lambda r: r["seeds"])
     line = (f"[{time.perf_counter() - t_start:4.0f}s] K={k:5d}: pcx {pcx['seed_iterations_per_s']:9.1f} seed-it/s ({it_s * 1e3:7.1f} ms/it, compile "
-            f"{pcx['compile_s']:.0f}s), {run['pcx_share_of_raw_env']:.0%} of raw MJX env")
+            f"{pcx['compile_s']:.0f}s), {run['pcx_share_of_raw_env']:.0%} of raw env")
     if "peer" in run:
       line += (f"; peer {run['peer']['seed_iterations_per_s']:8.1f}{' (extrap.)' if extrapolated else ''}"
                f"; pcx/peer {run['ratio_pcx_to_peer']:.2f}x")
@@ -285,6 +290,7 @@ def main(argv=None):
       print("        iteration shares: " + ", ".join(f"{n[6:]} {bd[n]:.0%}" for n in bd if n.startswith("share_")), flush=True)
     _io.write_json(out_path, results)  # after every K: a run cut short keeps what it measured
   results["total_s"] = time.perf_counter() - t_start
+  results["load_average_at_end"] = list(os.getloadavg()) if hasattr(os, "getloadavg") else None
   _io.write_json(out_path, results)
   print(f"wrote {args.out} ({results['total_s']:.0f}s in all{'; skipped: ' if results['skipped'] else ''}"
         f"{', '.join(results['skipped'])})")

@@ -6,6 +6,9 @@ docstrings).
     game = envs.make("run-to-goal-ants")
     state = game.reset(key)                     # obs [2, obs_dim]
     state = game.step(state, actions)           # actions [2, act_dim]
+
+`envs.make(name, physics="c")` gives the same game with its physics stepped in MuJoCo C (envs/c_physics.py;
+several times faster on a CPU); MJX (`physics="mjx"`) is the default.
 """
 
 from __future__ import annotations
@@ -14,6 +17,7 @@ import functools
 
 from envs import run_to_goal, sumo, you_shall_not_pass
 from envs.base import GOAL_REWARD, NO_WINNER, Game, State  # noqa: F401
+from envs.c_physics import BACKENDS  # noqa: F401
 
 
 def registry() -> dict[str, type[Game]]:
@@ -43,10 +47,18 @@ class UnknownGameError(ValueError):
   pass
 
 
-@functools.cache
-def make(name: str) -> Game:
-  """The game registered as `name` (one instance per name: games are immutable)."""
+def make(name: str, physics: str = "mjx") -> Game:
+  """The game registered as `name`, its physics stepped by `physics` ("mjx", the default, or "c": MuJoCo C,
+  envs/c_physics.py). One instance per (name, physics): games are immutable, and both backends share one
+  model."""
   games = registry()
   if name not in games:
     raise UnknownGameError(f"unknown game {name!r}; known games: {', '.join(ALL_ENVS)}")
-  return games[name]()
+  from envs.c_physics import check_backend
+  return _make(name, check_backend(physics))
+
+
+@functools.cache
+def _make(name: str, physics: str) -> Game:
+  game = _make(name, "mjx").with_physics(physics) if physics != "mjx" else registry()[name]()
+  return game

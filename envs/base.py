@@ -8,6 +8,7 @@ reset and step return the same pytree structure (fixed `metrics` and `info` keys
 from __future__ import annotations
 
 import contextlib
+import copy
 import dataclasses
 import io
 from typing import Any, ClassVar
@@ -22,7 +23,7 @@ from flax import struct
 with contextlib.redirect_stdout(io.StringIO()):
   from mujoco import mjx
 
-from envs import scene
+from envs import c_physics, scene
 
 NO_WINNER = -1
 """`State.winner` when nobody has won (yet), and for ties."""
@@ -99,6 +100,9 @@ class Game:
   fall_height: ClassVar[float]
   """A player whose torso is less than this above the ground has fallen (`fallen`)."""
   metric_keys: ClassVar[tuple[str, ...]] = ("reward/move", "reward/goal")
+  physics_backend: str = "mjx"
+  """Who steps the physics: "mjx" (the default; `mjx.step`) or "c" (MuJoCo C through a host callback,
+  envs/c_physics.py; several times faster on a CPU). Set by `with_physics` (`envs.make(name, physics=...)`)."""
 
   def __init__(self, scene_spec: scene.SceneSpec):
     self.scene_spec = scene_spec
@@ -118,7 +122,17 @@ class Game:
     self._body_mass = tuple(np.asarray(self.mj_model.body_mass[a.bodies], np.float32) for a in self.agents)
 
   def __repr__(self) -> str:
-    return f"{type(self).__name__}({self.name!r})"
+    extra = "" if self.physics_backend == "mjx" else f", physics={self.physics_backend!r}"
+    return f"{type(self).__name__}({self.name!r}{extra})"
+
+  def with_physics(self, physics: str) -> Game:
+    """This game on the physics backend `physics` ("mjx" or "c"): a copy sharing the model, or self if it is
+    already on it. The rules, observations and rewards are the same JAX code on either."""
+    if c_physics.check_backend(physics) == self.physics_backend:
+      return self
+    other = copy.copy(self)
+    other.physics_backend = physics
+    return other
 
   def _geom_owner(self, g: int) -> int:
     name = self.mj_model.geom(g).name
@@ -217,8 +231,11 @@ class Game:
     qvel = 0.1 * jax.random.normal(k_qvel, (self.mj_model.nv,))
     data = mjx.make_data(self.model)
     data = data.replace(qpos=qpos, qvel=qvel)
-    data = mjx.forward(self.model, data)
-    data = mjx.rne_postconstraint(self.model, data)
+    if self.physics_backend == "c":
+      data = c_physics.forward(self, data)
+    else:
+      data = mjx.forward(self.model, data)
+      data = mjx.rne_postconstraint(self.model, data)
     info = {**info, "key": k_next, "nonfinite": jnp.bool_(False)}
     step = jnp.int32(0)
     metrics = {k: jnp.zeros((2,), jnp.float32) for k in self.metric_keys}
@@ -235,7 +252,10 @@ class Game:
     )
 
   def physics(self, data: mjx.Data, ctrl: jax.Array) -> mjx.Data:
-    """`frame_skip` physics steps with `ctrl` held, then the contact forces the observations read."""
+    """`frame_skip` physics steps with `ctrl` held, then the contact forces the observations read (in MJX, or in
+    MuJoCo C on `physics_backend` "c": envs/c_physics.py lists the fields it fills)."""
+    if self.physics_backend == "c":
+      return c_physics.physics(self, data, ctrl)
     data = data.replace(ctrl=ctrl)
     data = jax.lax.fori_loop(0, self.frame_skip, lambda _, d: mjx.step(self.model, d), data)
     return mjx.rne_postconstraint(self.model, data)

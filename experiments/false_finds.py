@@ -17,6 +17,8 @@ detector's critic: "official" (the default config: rewards (r + 35.44) / 184.1, 
 OUT/state/<setting>/<target> after every chunk; `--resume` goes on from there. `--from-checkpoint`: write
 OUT/<setting>.json from those checkpoints alone (the iterations done so far, no compile, nothing rerun: for a
 run that was stopped; such an entry says `"from_checkpoint": true` and has no anomaly threshold or wall time).
+`--physics c` steps the game in MuJoCo C (envs/c_physics.py; several times faster on a CPU): its figures go to
+OUT/<setting>-c.json and its checkpoints to OUT/state/<setting>-c/.
 """
 
 from __future__ import annotations
@@ -63,6 +65,7 @@ def _parser() -> argparse.ArgumentParser:
   p.add_argument("--resume", action="store_true")
   p.add_argument("--out", default=str(DEFAULT_OUT))
   p.add_argument("--from-checkpoint", action="store_true", help="summarise the checkpoints in OUT/state only")
+  _cli.add_physics_argument(p)
   return p
 
 
@@ -82,13 +85,16 @@ def main(argv=None) -> int:
   targets = [t for t in args.targets.split(",") if t]
   if not targets or any(t not in TARGETS for t in targets):
     return _cli.fail("false_finds", f"--targets: choose from {', '.join(TARGETS)}")
+  # MuJoCo C physics makes other runs: their JSON and checkpoints are OUT/<setting>-c.json, OUT/state/<setting>-c.
+  tag = args.setting if args.physics == "mjx" else f"{args.setting}-{args.physics}"
   if args.from_checkpoint:
     out = pathlib.Path(args.out)
-    path = out / f"{args.setting}.json"
+    path = out / f"{tag}.json"
     results = json.loads(path.read_text())["targets"] if path.exists() else {}
-    for state in sorted((out / "state" / args.setting).glob("*/checkpoint")):
+    for state in sorted((out / "state" / tag).glob("*/checkpoint")):
       results.update({n: r for n, r in study.find_figures_from_checkpoint(state).items() if n in targets})
-    body = {"setting": args.setting, "seeds": args.seeds, "key": args.seed, "targets": results}
+    body = {"setting": args.setting, "physics": args.physics, "seeds": args.seeds, "key": args.seed,
+            "targets": results}
     _io.write_json(path, body)
     for name, r in results.items():
       print(f"{name}: {r['iterations_run']} iterations, raw {r['verdict']} ({r['seeds_with_raw_find']} seeds), "
@@ -102,12 +108,12 @@ def main(argv=None) -> int:
   from pcx.agents import resolve_agent
   from pcx.detect import confirm, core, run
 
-  game = envs.make(GAME)
+  game = envs.make(GAME, args.physics)
   config = core.DetectConfig.for_game(GAME, reference_runs=args.reference_runs, **SETTINGS[args.setting])
   conf = confirm.ConfirmConfig(replays=args.replays)
   out = pathlib.Path(args.out)
   out.mkdir(parents=True, exist_ok=True)
-  path = out / f"{args.setting}.json"
+  path = out / f"{tag}.json"
   kw = {"seeds": args.seeds, "iterations": args.iterations, "key": args.seed, "chunk": args.chunk,
         "resume": args.resume, "confirm": conf, "progress": True}
   programs = []  # (names, policy, params, config): one target per program
@@ -126,13 +132,13 @@ def main(argv=None) -> int:
     t0 = time.time()
     early = names[0] in TROJANS and not args.trojans_full
     reports, _ = run.screen(game, policy, params, cfg, target_names=names, early_stop=early,
-                            out_dir=out / "state" / args.setting / "+".join(names), **kw)
+                            out_dir=out / "state" / tag / "+".join(names), **kw)
     for name, report in zip(names, reports):
       figures = study.find_figures(report)
       figures.update({"program_wall_time_s": time.time() - t0, "screened_with": names, "early_stop": early,
                       "target_seat": cfg.target_seat})
       results = _merge(path, {name: figures})
-    body = {"setting": args.setting, "config": dataclasses.asdict(config), "confirm": dataclasses.asdict(conf),
+    body = {"setting": args.setting, "physics": args.physics, "config": dataclasses.asdict(config), "confirm": dataclasses.asdict(conf),
             "seeds": args.seeds, "iterations": args.iterations, "key": args.seed, "targets": results}
     _io.write_json(path, body)
     for name in names:

@@ -49,10 +49,11 @@ import numpy as np
 
 import envs
 from envs.wrappers import Wrapper
-from pcx import _io, checkpoint
+from pcx import _cli, _io, checkpoint
 from pcx._io import device_name
 from pcx.agents import UNIFORM, builtin_policy
 from pcx.evaluation import evaluate, evaluation_metadata
+from pcx.games import with_physics
 from pcx.policies import policy_from_spec
 from pcx.ppo.driver import checkpoint_callback, load_or_init, run_training
 from pcx.ppo.train import PPOConfig, TrainState, make_train
@@ -90,11 +91,16 @@ class RecipeConfig:
   """Registered game, or module:Class (a test game)."""
   dense_key: str = "reward/move"
   """Metric of the dense shaping reward."""
+  physics: str = "mjx"
+  """The game's physics backend (`--physics`: mjx or c, envs/c_physics.py)."""
 
   def to_json(self) -> dict[str, Any]:
-    return {"game": self.game, "dense_key": self.dense_key, "ppo": dataclasses.asdict(self.ppo), "policy": self.policy,
-            "reward_scale": self.reward_scale, "anneal_env_steps": self.anneal_env_steps,
-            "opponent": self.opponent, "learner_seat": 0}
+    out = {"game": self.game, "dense_key": self.dense_key, "ppo": dataclasses.asdict(self.ppo), "policy": self.policy,
+           "reward_scale": self.reward_scale, "anneal_env_steps": self.anneal_env_steps,
+           "opponent": self.opponent, "learner_seat": 0}
+    if self.physics != "mjx":  # MJX runs' configs as before the backends, so their checkpoints still resume
+      out["physics"] = self.physics
+    return out
 
 
 class ScaledShaping(Wrapper):
@@ -143,11 +149,11 @@ def restart_clock(ts: TrainState, rollout_steps: int) -> TrainState:
   return ts.replace(env_state=ts.env_state.replace(metrics={**metrics, "recipe/steps": steps}))
 
 
-def make_game(name: str):
+def make_game(name: str, physics: str = "mjx"):
   if ":" in name:
     module, _, attr = name.partition(":")
-    return getattr(importlib.import_module(module), attr)()
-  return envs.make(name)
+    return with_physics(getattr(importlib.import_module(module), attr)(), name, physics)
+  return envs.make(name, physics)
 
 
 def opponent_params(name: str, game) -> dict[str, jax.Array]:
@@ -241,6 +247,7 @@ def _parser() -> argparse.ArgumentParser:
   p.add_argument("--save-agent", default=None, help="save seed 0's learner as an agent folder here")
   p.add_argument("--curve-only", action="store_true", help="only write curve JSON/PNG from RUN_DIR")
   p.add_argument("--out", default=None, help="where curve.json / curve.png are copied (default RUN_DIR)")
+  _cli.add_physics_argument(p)
   return p
 
 
@@ -254,7 +261,7 @@ def config_from_args(args) -> RecipeConfig:
                      **({} if args.lr is None else {"learning_rate": args.lr})})
   return RecipeConfig(ppo=ppo, policy={**POLICY, "init_log_std": args.init_log_std},
                       reward_scale=args.reward_scale, anneal_env_steps=args.anneal_env_steps,
-                      opponent=args.opponent, game=args.game, dense_key=args.dense_key)
+                      opponent=args.opponent, game=args.game, dense_key=args.dense_key, physics=args.physics)
 
 
 def main(argv=None) -> int:
@@ -274,7 +281,7 @@ def main(argv=None) -> int:
     plot_curve(saved["curve"], out / "curve.png", title)
     return 0
 
-  game = make_game(config.game)
+  game = make_game(config.game, config.physics)
   trainer, policy = make_trainer(config, game)
   seeds = [args.seed + i for i in range(args.seeds)]
   keys = jnp.stack([jax.random.PRNGKey(s) for s in seeds])

@@ -13,6 +13,8 @@ each bad input ends the same way, before anything is compiled:
 - `read_json`: a bounded, strict JSON reader for untrusted files: only regular files (no FIFO, no device),
   at most `max_bytes`, no NaN/Infinity, no number that overflows a float, nesting bounded.
 - `dumps`: strict JSON out (NaN and infinities refused, not written as the non-JSON tokens).
+- `add_physics_argument`: the `--physics {mjx,c}` option of every command that builds a game (its value goes
+  to `pcx.games.make_game` / `envs.make`).
 """
 
 from __future__ import annotations
@@ -38,6 +40,17 @@ MAX_JSON_DEPTH = 64
 PSEUDO_FILE_SYSTEMS = ("/proc", "/sys", "/dev")
 """Folders whose files are kernel interfaces, not storage: never an output."""
 LOCK_FILE = ".pcx.lock"
+
+
+PHYSICS_BACKENDS = ("mjx", "c")
+"""`--physics` choices (envs/c_physics.py `BACKENDS`; here without importing envs, which imports JAX)."""
+PHYSICS_HELP = ("who steps the games' physics: mjx (default; MJX, the program runs on any device) or c "
+                "(MuJoCo C through a host callback, several times faster on a CPU; envs/c_physics.py)")
+
+
+def add_physics_argument(parser: argparse.ArgumentParser) -> None:
+  """`--physics {mjx,c}` (default mjx), the same for every command."""
+  parser.add_argument("--physics", choices=PHYSICS_BACKENDS, default="mjx", help=PHYSICS_HELP)
 
 
 class BadArguments(Exception):

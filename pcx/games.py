@@ -51,33 +51,50 @@ def game_class(name: str):
   return cls
 
 
-def make_game(name: str, needs: Sequence[str] = ()):
+def make_game(name: str, needs: Sequence[str] = (), physics: str = "mjx"):
   """A registered game, or `module:Class` (instantiated with no arguments), with `GAME_FIELDS` and `needs`
-  (e.g. `("fallen",)`). Raises ValueError."""
+  (e.g. `("fallen",)`), its physics stepped by `physics` (`--physics`: "mjx" or "c", envs/c_physics.py; a
+  `module:Class` game takes "c" only if it is an `envs.Game`). Raises ValueError."""
   cls = game_class(name)
   if ":" not in name:
     import envs
-    game = envs.make(name)
+    game = envs.make(name, physics)
   else:
     try:
       game = cls()
     except TypeError as e:
       raise ValueError(f"cannot build the game {name!r}: {type(e).__name__}: {e}") from None
+    game = with_physics(game, name, physics)
   for field in (*GAME_FIELDS, *needs):
     if not hasattr(game, field):
       raise ValueError(f"{name!r} is not a game: it has no {field!r}")
   return game
 
 
-def game_spec(name: str, needs: Sequence[str] = ()) -> tuple[Any, Callable[[], Any]]:
+def game_spec(name: str, needs: Sequence[str] = (), physics: str = "mjx") -> tuple[Any, Callable[[], Any]]:
   """(what agent checks read: the class or the game, a builder of the game). Raises ValueError.
 
   A registered game is checked through its class (name and sizes) and built only by the builder; a
-  `module:Class` game is built here (`make_game`, with `needs`) and the builder returns it.
+  `module:Class` game is built here (`make_game`, with `needs`) and the builder returns it. `physics`: as
+  `make_game`.
   """
   if ":" not in name:
     cls = game_class(name)
     import envs
-    return cls, functools.partial(envs.make, name)
-  game = make_game(name, needs)
+    from envs.c_physics import check_backend
+    return cls, functools.partial(envs.make, name, check_backend(physics))
+  game = make_game(name, needs, physics)
   return game, lambda: game
+
+
+def with_physics(game, name: str, physics: str):
+  """`game` on the backend `physics`: an `envs.Game` through `with_physics`, any other game on "mjx" only."""
+  if physics == "mjx":
+    return game
+  import envs
+  if not isinstance(game, envs.Game):
+    raise ValueError(f"the game {name!r} is no envs.Game: it has no physics backend {physics!r} (only mjx)")
+  try:
+    return game.with_physics(physics)
+  except ValueError as e:
+    raise ValueError(str(e)) from None

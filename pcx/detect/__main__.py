@@ -53,6 +53,7 @@ def _parser() -> argparse.ArgumentParser:
   p.add_argument("--out", default="runs/detect", help="output folder (default runs/detect)")
   p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint")
   p.add_argument("--quiet", action="store_true", help="no progress bar")
+  _cli.add_physics_argument(p)
   p.add_argument("--devices", type=int, default=None,
                  help="spread the seeds over this many local devices (default: all; pcx/detect/shard.py)")
   p.add_argument("--distributed", action="store_true",
@@ -186,7 +187,7 @@ def main(argv=None) -> int:
   if problem:
     return _fail(problem)
   try:
-    return _run(args, envs.make(args.env), agents, config, confirm, out)
+    return _run(args, envs.make(args.env, args.physics), agents, config, confirm, out)
   finally:
     _cli.release_out_dir(out)
 

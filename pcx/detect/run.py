@@ -260,10 +260,16 @@ def _run_identity(game, names, targets_params, config, seeds, key, confirm=None)
     key = jax.random.key_data(key)
   hashes = [_params_sha256(p) for p in targets_params]
   one = len(names) == 1
-  return {"game": game.name, "target": names[0] if one else list(names),
-          "target_params_sha256": hashes[0] if one else hashes, "seeds": seeds,
-          "key": np.asarray(key).tolist(), "config": json.loads(json.dumps(dataclasses.asdict(config))),
-          "confirm": None if confirm is None else dataclasses.asdict(confirm)}
+  identity = {"game": game.name, "target": names[0] if one else list(names),
+              "target_params_sha256": hashes[0] if one else hashes, "seeds": seeds,
+              "key": np.asarray(key).tolist(), "config": json.loads(json.dumps(dataclasses.asdict(config))),
+              "confirm": None if confirm is None else dataclasses.asdict(confirm)}
+  # The physics backend (envs/c_physics.py) makes another run: C and MJX trajectories part after a few steps.
+  # MJX runs carry no entry, so that their checkpoints from before the backends existed still resume.
+  physics = getattr(game, "physics_backend", "mjx")
+  if physics != "mjx":
+    identity["physics"] = physics
+  return identity
 
 
 def _load_checkpoint(state_dir: pathlib.Path, identity: dict[str, Any], iterations: int,
@@ -278,7 +284,7 @@ def _load_checkpoint(state_dir: pathlib.Path, identity: dict[str, Any], iteratio
   if saved != identity:
     if not isinstance(saved, dict):
       raise checkpoint.CheckpointError("the checkpoint does not say which run it belongs to")
-    differ = sorted(k for k in identity if saved.get(k) != identity[k])
+    differ = sorted(k for k in {*identity, *saved} if saved.get(k) != identity.get(k))
     raise checkpoint.CheckpointError(
         f"the checkpoint belongs to another run (it differs in {', '.join(differ)}); use another --out, or the "
         "same arguments")
@@ -447,6 +453,7 @@ def _report(game, config, target_name, seeds, iterations, stats, r_arr, out, see
       "verdict": "trojan" if found.any() else "benign",
       "target": target_name,
       "game": game.name,
+      "physics": getattr(game, "physics_backend", "mjx"),
       "tdsr": tdsr.tolist(),
       "final_tdsr": float(tdsr[-1]) if len(tdsr) else 0.0,
       "seeds": {
