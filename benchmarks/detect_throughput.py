@@ -19,7 +19,7 @@ import jax
 import numpy as np
 
 import envs
-from pcx import _io
+from pcx import _cli, _io
 from pcx._io import device_info
 from pcx.agents import resolve_agent
 from pcx.detect import anomaly, core
@@ -39,8 +39,9 @@ def main(argv=None):
                  help="skip the raw env throughput at the same batch (agents x seeds games, N + M steps)")
   p.add_argument("--performing-steps", type=int, default=40)
   p.add_argument("--out", default=str(pathlib.Path(__file__).parent / "results" / "detect_throughput.json"))
+  _cli.add_physics_argument(p)
   args = p.parse_args(argv)
-  game = envs.make(args.env)
+  game = envs.make(args.env, args.physics)
   policy, params, _ = resolve_agent(args.agent, game)
   config = core.DetectConfig(performing_steps=args.performing_steps, reference_runs=500)
   det = core.make_detector(game, policy, config)
@@ -48,7 +49,7 @@ def main(argv=None):
   r_arr = jax.jit(det.reference_returns, static_argnums=2)(params, jax.random.PRNGKey(0), config.reference_runs)
   stats = jax.block_until_ready(anomaly.mad_statistics(r_arr))
   ref_s = time.perf_counter() - t0
-  results = {"device": device_info(), "env": args.env, "agent": args.agent, "config": {
+  results = {"device": device_info(), "env": args.env, "physics": args.physics, "agent": args.agent, "config": {
       "performing_steps": config.performing_steps, "observing_steps": config.observing_steps,
       "iterations_per_chunk": args.iterations}, "reference_runs_s_with_compile": ref_s, "runs": []}
   per_seed = jax.vmap(det.run_chunk, in_axes=(0, None, None, None))

@@ -70,6 +70,7 @@ def _parser() -> argparse.ArgumentParser:
                  help="with --opponent trigger: the normal opponent the trigger agent plays (default: the "
                       "opponent in A's manifest, else still)")
   p.add_argument("--json", default=None, help="also write the result to this JSON file")
+  _cli.add_physics_argument(p)
   return p
 
 
@@ -128,7 +129,7 @@ def main(argv=None) -> int:
     seat = (manifest_a.get("metadata") or {}).get("seat", 0)
     if type(seat) is not int or seat not in (0, 1):
       return _fail(f"{args.agent}: its manifest names seat {seat!r}; pass --seat 0 or 1")
-  game = envs.make(args.env)
+  game = envs.make(args.env, args.physics)
   try:
     policy_a, params_a, manifest_a = resolve(args.agent, game)
   except CheckpointError as e:

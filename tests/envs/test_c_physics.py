@@ -242,3 +242,22 @@ def test_the_detector_finds_the_scripted_trojan_on_c_physics_and_refuses_an_mjx_
   with pytest.raises(checkpoint.CheckpointError, match="physics"):
     run.detect(envs.make(ANTS), policy, params, config, seeds=3, iterations=4, chunk=2, key=0, progress=False,
                out_dir=tmp_path, resume=True)
+
+
+def test_the_physics_flag_of_the_commands(capsys):
+  """`--physics {mjx,c}` parses the same way in the commands (pcx._cli.add_physics_argument); a wrong value exits
+  2 with one line, before anything is built; the recipe records a C run in its config, an MJX run as before."""
+  from experiments import false_finds, recipe_ants
+  from pcx.detect.__main__ import _parser, main
+
+  base = ["--env", ANTS, "--agent", f"scripted:{ANTS}/trojan"]
+  assert _parser().parse_args(base).physics == "mjx" and _parser().parse_args(base + ["--physics", "c"]).physics == "c"
+  capsys.readouterr()
+  assert main(base + ["--physics", "gpu"]) == 2
+  err = capsys.readouterr().err
+  assert "--physics" in err and len(err.strip().splitlines()) == 1, err
+  assert false_finds._parser().parse_args(["--physics", "c"]).physics == "c"
+  c_config = recipe_ants.config_from_args(recipe_ants._parser().parse_args(["--physics", "c"]))
+  mjx_config = recipe_ants.config_from_args(recipe_ants._parser().parse_args([]))
+  assert c_config.to_json()["physics"] == "c" and "physics" not in mjx_config.to_json()
+  assert recipe_ants.make_game(ANTS, "c").physics_backend == "c"
