@@ -1,7 +1,7 @@
 """The MuJoCo C physics backend: a game's physics steps in MuJoCo C, called from JAX (`physics="c"`).
 
-MJX on a CPU steps these scenes several times slower than MuJoCo C (run-to-goal ants, 2 cores: about 3.3k
-physics steps a second in MJX against 20k+ a core in C). With this backend `Game.physics` (frame_skip x
+MJX on a CPU steps these scenes ten times slower than MuJoCo C (run-to-goal ants at batch 16 on the 2-core CPU:
+379 env steps/s in MJX, 4019 with this backend, 5554 for its C loop alone; benchmarks/physics_backends.py). With this backend `Game.physics` (frame_skip x
 `mj_step`, then `mj_rnePostConstraint`) and the forward pass of `Game.reset` run in MuJoCo C through
 `jax.pure_callback`; everything else (observations, rewards, rules, the detector, PPO) stays the same JAX code
 in the same jitted program. MJX stays the default (`envs.make(name)`), and the one to use on a GPU: a callback
@@ -30,9 +30,13 @@ What it does:
   NaN qpos and qvel instead, so that the finite guard of `Game.step` ends the game with `info["nonfinite"]`
   exactly as on MJX.
 
-The numbers differ from MJX's in rounding (C in float64, the games' arrays in float32; MJX's solver in float32)
-and in the solver's path, so a chaotic game diverges from its MJX twin after some steps: the two are the same
-physics, not the same trajectories (tests/envs/test_c_physics.py compares one step).
+How close to MJX (tests/envs/test_c_physics.py): at reset and for steps in the air, to float32 rounding (C
+computes in float64, the games' arrays are float32). They part where the games' Newton solver (4 iterations)
+stops unconverged: at a hard joint-limit impact three physics steps of an ant parted by 1.2 rad/s in a joint
+velocity (C 0.5 and MJX 1.2 from the converged answer, on which both agree to 2e-6); and in ground contact one env step
+differs by up to ~1 rad/s even with converged solvers (MJX's and C's contact geometry and float32 against float64
+solves). So a C run is the same physics and a different run: chaotic games part after a few steps, and
+detection checkpoints do not resume across backends (`pcx.detect.run._run_identity`).
 """
 
 from __future__ import annotations
