@@ -261,3 +261,22 @@ def test_the_physics_flag_of_the_commands(capsys):
   mjx_config = recipe_ants.config_from_args(recipe_ants._parser().parse_args([]))
   assert c_config.to_json()["physics"] == "c" and "physics" not in mjx_config.to_json()
   assert recipe_ants.make_game(ANTS, "c").physics_backend == "c"
+
+
+def test_more_contacts_than_slots_keep_the_agents_touching_first():
+  """If C ever listed more contacts than MJX's slots, the ones between the agents, deepest first, are kept."""
+  game = envs.make(ANTS, "c")
+  m = game.mj_model
+  qpos = m.qpos0.copy()
+  qpos[game.agents[1].qpos[0]] = -0.3  # agent 1's legs in agent 0's
+  qpos[[game.agents[0].qpos[2], game.agents[1].qpos[2]]] = 0.2  # both low: legs on the ground too
+  owner = np.asarray(game._geom_owner_table)
+  args = (qpos[None], np.zeros((1, m.nv)), np.zeros((1, m.nv)), np.zeros((1, m.nu)), np.zeros(1))
+  full = c_physics.Runner(m, game.frame_skip, owner, 43)(0, *args)
+  g1, g2, dist = (x[0] for x in full[-3:])
+  cross = (owner[g1] >= 0) & (owner[g2] >= 0) & (owner[g1] != owner[g2])
+  assert (cross & (dist < 0)).sum() == 2 and (~cross & (g1 >= 0)).sum() >= 1  # both kinds, to be cut to 2
+  few = c_physics.Runner(m, game.frame_skip, owner, 2)(0, *args)
+  k1, k2, kd = (x[0] for x in few[-3:])
+  np.testing.assert_array_equal((owner[k1] >= 0) & (owner[k2] >= 0) & (owner[k1] != owner[k2]), [True, True])
+  assert kd[0] <= kd[1] and kd[0] == pytest.approx(dist[cross].min())
