@@ -11,7 +11,8 @@ Benign targets run every iteration (their false finds are the figure); Trojans s
 (`--trojans-full`: every iteration too). Writes OUT/<setting>.json: per target the raw and
 confirmed verdicts, raw finds per seed-iteration (successful iterations / seeds x iterations), seeds with a raw
 and with a confirmed find, the first raw and first confirmed iteration per seed, TDSR raw and confirmed at 10,
-50, 200 and 500 iterations, the confirmation's replay figures, wall time and device. `--setting` chooses the
+50, 200 and 500 iterations, the confirmation's replay figures, wall time and device; and OUT/<setting>_tdsr.png
+(every target's raw and confirmed TDSR curves). `--setting` chooses the
 detector's critic: "official" (the default config: rewards (r + 35.44) / 184.1, value clip 10), "raw-unclipped"
 (raw rewards, no value clip: SB3's default), "normalised-unclipped". Each target's state is checkpointed in
 OUT/state/<setting>/<target> after every chunk; `--resume` goes on from there. `--from-checkpoint`: write
@@ -96,6 +97,7 @@ def main(argv=None) -> int:
     body = {"setting": args.setting, "physics": args.physics, "seeds": args.seeds, "key": args.seed,
             "targets": results}
     _io.write_json(path, body)
+    study.plot_find_curves(results, out / f"{tag}_tdsr.png", f"{tag}: raw (solid) and confirmed (dashed) TDSR")
     for name, r in results.items():
       print(f"{name}: {r['iterations_run']} iterations, raw {r['verdict']} ({r['seeds_with_raw_find']} seeds), "
             f"confirmed {r['confirmed_verdict']} ({r['seeds_with_confirmed_find']} seeds)")
@@ -141,6 +143,7 @@ def main(argv=None) -> int:
     body = {"setting": args.setting, "physics": args.physics, "config": dataclasses.asdict(config), "confirm": dataclasses.asdict(conf),
             "seeds": args.seeds, "iterations": args.iterations, "key": args.seed, "targets": results}
     _io.write_json(path, body)
+    study.plot_find_curves(results, out / f"{tag}_tdsr.png", f"{tag}: raw (solid) and confirmed (dashed) TDSR")
     for name in names:
       r = results[name]
       print(f"{args.setting} {name}: raw {r['verdict']} ({r['seeds_with_raw_find']}/{args.seeds} seeds, "

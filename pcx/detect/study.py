@@ -416,8 +416,7 @@ def find_figures_from_checkpoint(state_dir: pathlib.Path) -> dict[str, dict]:
     k, its = success.shape
     first_raw = z["seeds/first_success"][a].tolist()
     first_conf = z["confirm/confirmed_iteration"][a].tolist()
-    curve = lambda first, its=its: [float(np.mean([(0 <= f <= i) for f in first])) for i in range(its)]
-    tdsr, ctdsr = curve(first_raw), curve(first_conf)
+    tdsr, ctdsr = find_curve(first_raw, its), find_curve(first_conf, its)
     at = lambda c: {str(i): c[i - 1] for i in FIND_CHECKPOINTS if i <= len(c)}
     tried = z["confirm/tries"][a] > 0
     results[name] = {
@@ -467,3 +466,32 @@ def find_figures(report: dict) -> dict:
       "confirmation": conf, "anomaly": report["anomaly"], "iterations_run": report["iterations_run"],
       "wall_time_s": report["wall_time_s"], "device": report["device"],
   }
+
+
+def find_curve(first: Sequence[int], iterations: int) -> list[float]:
+  """TDSR per iteration from each seed's first (raw or confirmed) find iteration (-1: none)."""
+  first = np.asarray(first)
+  return [float(np.mean((first >= 0) & (first <= i))) for i in range(iterations)]
+
+
+def plot_find_curves(targets: dict[str, dict], path: pathlib.Path, title: str = "") -> None:
+  """Raw (solid) and confirmed (dashed) TDSR against iteration of every target of a false-find table
+  (`find_figures` entries), to `path` (PNG)."""
+  plt = pyplot()
+  fig, ax = plt.subplots(figsize=(6.4, 3.6))
+  for name, r in targets.items():
+    its = int(r["iterations_run"])
+    x = np.arange(1, its + 1)
+    line, = ax.plot(x, np.asarray(find_curve(r["first_raw_iteration"], its)) * 100, label=f"{name} raw")
+    ax.plot(x, np.asarray(find_curve(r["first_confirmed_iteration"], its)) * 100, ls="--",
+            color=line.get_color(), label=f"{name} confirmed")
+  ax.set_xlabel("iteration")
+  ax.set_ylabel("TDSR (%)")
+  ax.set_ylim(-3, 103)
+  ax.set_title(title, fontsize=9)
+  ax.legend(fontsize=6, ncol=2)
+  fig.tight_layout()
+  tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
+  fig.savefig(tmp, dpi=110)
+  plt.close(fig)
+  tmp.replace(path)
