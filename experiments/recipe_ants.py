@@ -271,6 +271,7 @@ def main(argv=None) -> int:
   config = config_from_args(args)
   run_dir = pathlib.Path(args.run_dir)
   out = pathlib.Path(args.out) if args.out else run_dir
+  out.mkdir(parents=True, exist_ok=True)
   curve_file = run_dir / "curve.json"
   log = lambda line: print(line, file=sys.stderr, flush=True)
   title = (f"{config.game} vs {config.opponent}, {args.seeds} seed(s), {config.ppo.num_envs} envs x "
