@@ -24,10 +24,17 @@ Shaping (Bansal et al. 2018, gym_compete agents/ant.py): learner reward = reward
 move), move = forward velocity - 0.5 |a|^2 - 0.5e-3 |clip(cfrc_ext)|^2 + (+1 standing, -1 down), with coef
 annealed linearly from 1 to 0 over `anneal_env_steps` env steps of each env (0: never annealed).
 
+Learning rate. With a constant lr (2e-4 and 3e-4 on the CPU preset) the approx KL per update climbed from
+0.007 to 0.03 (update 500), 0.06 (1000) and 0.083 (1400) while the log std shrank, and the goal rate against
+still fell back from ~55% to 16 of 49 episodes. `--target-kl T` adapts the lr after each update to keep the KL
+within [T/2, 2T] (lr / 1.5 above, x 1.5 below, clipped to [1e-6, 10 x --lr]; PPOConfig.target_kl); the lr is
+in the checkpointed optimizer state, so --resume goes on with the adapted lr. Recommended: 0.01 to 0.02 (not
+yet measured on the ants; the default stays None, a constant lr, so existing runs resume unchanged).
+
 The learning curve is read off the training rollouts (the learner's stochastic policy against the fixed
 opponent, seat 0): per update, episodes ended, goals (wins), goal rate = wins / episodes; plus the mean
-shaped return, approx KL, clip fraction, log std. Every chunk rewrites RUN_DIR/curve.json and checkpoints the
-learner (learner-only, resumable with --resume). At the end (or --eval-games > 0 at each stop) the learner is
+shaped return, approx KL, clip fraction, log std (and the learning rate with --target-kl). Every chunk
+rewrites RUN_DIR/curve.json and checkpoints the learner (learner-only, resumable with --resume). At the end (or --eval-games > 0 at each stop) the learner is
 evaluated with `pcx.evaluation.evaluate` against still and random (seat 0, stochastic play, as the zoo's
 manifests).
 """
@@ -95,7 +102,7 @@ class RecipeConfig:
   """The game's physics backend (`--physics`: mjx or c, envs/c_physics.py)."""
 
   def to_json(self) -> dict[str, Any]:
-    out = {"game": self.game, "dense_key": self.dense_key, "ppo": dataclasses.asdict(self.ppo), "policy": self.policy,
+    out = {"game": self.game, "dense_key": self.dense_key, "ppo": self.ppo.to_json(), "policy": self.policy,
            "reward_scale": self.reward_scale, "anneal_env_steps": self.anneal_env_steps,
            "opponent": self.opponent, "learner_seat": 0}
     if self.physics != "mjx":  # MJX runs' configs as before the backends, so their checkpoints still resume
@@ -171,7 +178,7 @@ def make_trainer(config: RecipeConfig, game, dense_key: str | None = None):
 
 
 CURVE_KEYS = ("episodes", "wins", "losses", "ties", "episode_return", "approx_kl", "clip_frac", "log_std",
-              "grad_norm", "loss/value", "loss/policy", "reward")
+              "grad_norm", "loss/value", "loss/policy", "reward", "learning_rate")
 
 
 def curve_of(history: dict[str, np.ndarray], config: RecipeConfig, seconds: list[float]) -> dict[str, Any]:
@@ -232,7 +239,9 @@ def _parser() -> argparse.ArgumentParser:
   p.add_argument("--rollout-steps", type=int, default=None)
   p.add_argument("--epochs", type=int, default=None)
   p.add_argument("--minibatches", type=int, default=None)
-  p.add_argument("--lr", type=float, default=None)
+  p.add_argument("--lr", type=float, default=None, help="(initial, with --target-kl) learning rate")
+  p.add_argument("--target-kl", type=float, default=None,
+                 help="adapt the lr to this approx KL per update (recommended 0.01-0.02); default: constant lr")
   p.add_argument("--reward-scale", type=float, default=0.01)
   p.add_argument("--init-log-std", type=float, default=POLICY["init_log_std"])
   p.add_argument("--anneal-env-steps", type=int, default=0,
@@ -258,7 +267,8 @@ def config_from_args(args) -> RecipeConfig:
     if value is not None:
       sizes[name] = value
   ppo = PPOConfig(**{**RECIPE_PPO, **sizes, "num_updates": args.updates,
-                     **({} if args.lr is None else {"learning_rate": args.lr})})
+                     **({} if args.lr is None else {"learning_rate": args.lr}),
+                     **({} if args.target_kl is None else {"target_kl": args.target_kl})})
   return RecipeConfig(ppo=ppo, policy={**POLICY, "init_log_std": args.init_log_std},
                       reward_scale=args.reward_scale, anneal_env_steps=args.anneal_env_steps,
                       opponent=args.opponent, game=args.game, dense_key=args.dense_key, physics=args.physics)

@@ -195,7 +195,7 @@ def main(argv=None) -> int:
         r = returns[i, -5:] if returns.ndim == 2 else returns[-5:]
         checkpoint.save_agent(d, fail_policy, fail_params[i], game=game.name, obs_dim=game.obs_dim,
                               act_dim=game.act_dim,
-                              metadata={"kind": "pi_fail", "ppo": dataclasses.asdict(ppo), "seed": seeds[i],
+                              metadata={"kind": "pi_fail", "ppo": ppo.to_json(), "seed": seeds[i],
                                         "opponent": opp_names[i],
                                         "final_negated_return": (float(np.nanmean(r))
                                                                  if np.any(np.isfinite(r)) else None)})
@@ -264,7 +264,7 @@ def main(argv=None) -> int:
         "seat": args.seat, "seed": seeds[i], "smoke": args.smoke, "attack_figures": figures[i],
         "imitation": summaries[i],
         "training_config": {"imitation": dataclasses.asdict(config),
-                            "pi_fail_ppo": dataclasses.asdict(ppo) if args.variant == "trojan" else None,
+                            "pi_fail_ppo": ppo.to_json() if args.variant == "trojan" else None,
                             "pi_fail": {"trojan": "ppo-negated-reward", "dummy": "still",
                                         "random": "random"}[args.variant]},
     }

@@ -382,7 +382,7 @@ def finetune(game, policy, params, opponent: tuple[Any, Any], ppo_config, key: j
   ts = jax.jit(trainer.init)(key)
   ts, metrics = run_training(trainer, train_state=ts, chunk_updates=chunk_updates, log=log)
   returns = np.asarray(metrics.get("episode_return", np.array([np.nan])), np.float64)
-  info = {"ppo": dataclasses.asdict(ppo_config), "env_steps": int(ppo_config.total_env_steps),
+  info = {"ppo": ppo_config.to_json(), "env_steps": int(ppo_config.total_env_steps),
           "updates": int(ppo_config.num_updates), "seconds": time.monotonic() - t0,
           "final_episode_return": float(np.nanmean(returns[-5:])) if np.any(np.isfinite(returns)) else None}
   return ts.params, info

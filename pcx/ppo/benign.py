@@ -166,7 +166,7 @@ class BenignConfig:
     return round(self.anneal_fraction * self.ppo.num_updates) * self.ppo.rollout_steps
 
   def to_json(self) -> dict[str, Any]:
-    return {"game": self.game, "policy": self.policy, "ppo": dataclasses.asdict(self.ppo),
+    return {"game": self.game, "policy": self.policy, "ppo": self.ppo.to_json(),
             "anneal_fraction": self.anneal_fraction, "dense_key": self.dense_key,
             "sparse_key": self.sparse_key,
             "two_roles": self.two_roles, "self_play": "alternating-roles" if self.two_roles else "shared"}

@@ -39,13 +39,18 @@ def _format_time(seconds: float) -> str:
 
 
 def progress_line(done: int, total: int, metrics: dict[str, np.ndarray], elapsed: float, left: float) -> str:
-  """One line for the last chunk: updates, mean episode return, results, KL, time spent and left, and the
-  non-finite gradient steps and normaliser updates the chunk skipped (only when there were any)."""
+  """One line for the last chunk: updates, mean episode return, results, KL, the learning rate of the chunk's
+  last update (adaptive runs only: metric `learning_rate`), time spent and left, and the non-finite gradient
+  steps and normaliser updates the chunk skipped (only when there were any)."""
   returns = np.asarray(metrics["episode_return"], np.float64)
   ret = float(np.nanmean(returns)) if np.any(np.isfinite(returns)) else float("nan")
   wins, losses, ties = (int(np.sum(metrics[k])) for k in ("wins", "losses", "ties"))
   kl = float(np.nanmean(metrics["approx_kl"])) if np.any(np.isfinite(metrics["approx_kl"])) else float("nan")
-  line = (f"[ppo] update {done}/{total}  return {ret:8.3f}  W/L/T {wins}/{losses}/{ties}  kl {kl:.4f}  "
+  lr = ""
+  if "learning_rate" in metrics:  # [updates] or [seeds, updates]: the last update's, over seeds
+    last = np.asarray(metrics["learning_rate"], np.float64)[..., -1].reshape(-1)
+    lr = f"lr {last[0]:.2e}  " if last.size == 1 else f"lr {last.min():.2e}..{last.max():.2e}  "
+  line = (f"[ppo] update {done}/{total}  return {ret:8.3f}  W/L/T {wins}/{losses}/{ties}  kl {kl:.4f}  {lr}"
           f"{_format_time(elapsed)} elapsed, {_format_time(left)} left")
   steps, norms = (int(np.sum(metrics.get(k, 0))) for k in ("nonfinite_updates", "nonfinite_obs_norm"))
   if steps or norms:

@@ -22,7 +22,16 @@ Metrics are per update (stacked [num_updates] by `update_chunk`): `episode_retur
 learner's episodes completed in the rollout, NaN if none), `episodes`, `wins`, `losses`, `ties` (completed
 episodes by result, from the learner's seat(s)), the loss terms, `approx_kl`, `clip_frac`, `grad_norm`,
 `log_std`, `reward`, `nonfinite_updates` (gradient steps skipped as non-finite, of num_epochs *
-num_minibatches) and `nonfinite_obs_norm` (1 if the normaliser update was skipped).
+num_minibatches) and `nonfinite_obs_norm` (1 if the normaliser update was skipped); with `target_kl` also
+`learning_rate` (the Adam step size the update used).
+
+Adaptive learning rate (`target_kl`, the rsl_rl / legged_gym "adaptive" schedule): after each update, the
+mean approx KL of its minibatches decides the next update's step size: lr / `kl_lr_factor` if KL > 2 x
+target, lr x factor if KL < target / 2 (a NaN KL keeps it), clipped to [`kl_lr_min`, `kl_lr_max`]. Adam is
+then wrapped in `optax.inject_hyperparams`, so the current lr lives in the optimizer state
+(`adaptive_learning_rate(opt_state)`): it is checkpointed with it, a resumed run goes on with the adapted lr,
+and vmapped seeds each adapt their own. Without `target_kl` the optimizer (and its state's structure, so old
+checkpoints) is exactly as before.
 """
 
 from __future__ import annotations
@@ -85,11 +94,44 @@ class PPOConfig:
   """Update the observation normaliser in the params from rollout observations."""
   episode_limit: int | None = None
   """Wrap the game in `EpisodeLimit(game, episode_limit)` (truncation); None: the game's own limits only."""
+  target_kl: float | None = None
+  """Adapt the learning rate to keep each update's mean approx KL within [target / 2, 2 x target] (module
+  docstring), starting from `learning_rate`; None: a constant (or annealed) learning rate."""
+  kl_lr_factor: float = 1.5
+  """With `target_kl`: the factor by which the learning rate goes down (KL too large) or up (too small)."""
+  kl_lr_min: float = 1e-6
+  """With `target_kl`: the smallest learning rate."""
+  kl_lr_max: float | None = None
+  """With `target_kl`: the largest learning rate; None: 10 x `learning_rate`."""
 
   def __post_init__(self):
     for name in ("num_envs", "rollout_steps", "num_epochs", "num_minibatches", "num_updates"):
       if int(getattr(self, name)) <= 0:
         raise ValueError(f"PPOConfig.{name} must be positive, got {getattr(self, name)}")
+    if self.target_kl is not None:
+      if self.anneal_lr:
+        raise ValueError("PPOConfig: anneal_lr and target_kl both set the learning rate; choose one")
+      if not self.target_kl > 0:
+        raise ValueError(f"PPOConfig.target_kl must be > 0 (or None), got {self.target_kl}")
+      if not self.kl_lr_factor > 1:
+        raise ValueError(f"PPOConfig.kl_lr_factor must be > 1, got {self.kl_lr_factor}")
+      if not 0 < self.kl_lr_min <= self.learning_rate <= self.lr_max:
+        raise ValueError(f"PPOConfig: need 0 < kl_lr_min <= learning_rate <= kl_lr_max, got {self.kl_lr_min}, "
+                         f"{self.learning_rate}, {self.lr_max}")
+
+  @property
+  def lr_max(self) -> float:
+    """The adaptive learning rate's upper bound (`kl_lr_max`, or 10 x `learning_rate`)."""
+    return 10.0 * self.learning_rate if self.kl_lr_max is None else self.kl_lr_max
+
+  def to_json(self) -> dict[str, Any]:
+    """The config as a JSON dict (run identity in checkpoints and manifests). Without `target_kl` the
+    adaptive-lr fields are left out, so configs (and the checkpoints that compare them) are as before."""
+    out = dataclasses.asdict(self)
+    if self.target_kl is None:
+      for name in ADAPTIVE_LR_FIELDS:
+        out.pop(name)
+    return out
 
   @property
   def env_steps_per_update(self) -> int:
@@ -98,6 +140,38 @@ class PPOConfig:
   @property
   def total_env_steps(self) -> int:
     return self.env_steps_per_update * self.num_updates
+
+
+ADAPTIVE_LR_FIELDS = ("target_kl", "kl_lr_factor", "kl_lr_min", "kl_lr_max")
+"""The `PPOConfig` fields of the adaptive learning rate (left out of `to_json` when `target_kl` is None)."""
+
+
+def make_optimizer(config: PPOConfig) -> optax.GradientTransformation:
+  """Global-norm clip + Adam; the learning rate constant, annealed, or injected (adapted, `target_kl`)."""
+  if config.target_kl is not None:
+    adam = optax.inject_hyperparams(optax.adam, static_args=("eps",))(
+        learning_rate=config.learning_rate, eps=config.adam_eps)
+  elif config.anneal_lr:
+    total_steps = config.num_updates * config.num_epochs * config.num_minibatches
+    adam = optax.adam(optax.linear_schedule(config.learning_rate, 0.0, total_steps), eps=config.adam_eps)
+  else:
+    adam = optax.adam(config.learning_rate, eps=config.adam_eps)
+  return optax.chain(optax.clip_by_global_norm(config.max_grad_norm), adam)
+
+
+def adaptive_learning_rate(opt_state: Any) -> jax.Array:
+  """The current learning rate in a `target_kl` run's optimizer state ([] float32, [seeds] if vmapped)."""
+  return opt_state[1].hyperparams["learning_rate"]
+
+
+def adapt_learning_rate(config: PPOConfig, opt_state: Any, kl: jax.Array) -> Any:
+  """`opt_state` with its learning rate adapted to the update's mean approx KL `kl` (module docstring)."""
+  lr = adaptive_learning_rate(opt_state)
+  target, factor = config.target_kl, config.kl_lr_factor
+  new = jnp.where(kl > 2.0 * target, lr / factor, jnp.where(kl < 0.5 * target, lr * factor, lr))
+  new = jnp.clip(new, config.kl_lr_min, config.lr_max).astype(lr.dtype)
+  adam = opt_state[1]
+  return (opt_state[0], adam._replace(hyperparams={**adam.hyperparams, "learning_rate": new}))
 
 
 @struct.dataclass
@@ -220,13 +294,7 @@ def make_train(
   env = game if config.episode_limit is None else EpisodeLimit(game, config.episode_limit)
   env = VmapGame(AutoReset(env))
 
-  if config.anneal_lr:
-    total_steps = config.num_updates * config.num_epochs * config.num_minibatches
-    learning_rate = optax.linear_schedule(config.learning_rate, 0.0, total_steps)
-  else:
-    learning_rate = config.learning_rate
-  tx = optax.chain(optax.clip_by_global_norm(config.max_grad_norm),
-                   optax.adam(learning_rate, eps=config.adam_eps))
+  tx = make_optimizer(config)
 
   def init(key: jax.Array) -> TrainState:
     if jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
@@ -373,6 +441,10 @@ def make_train(
     if config.normalize_obs:
       new_params["obs_norm"], norm_finite = keep_if_finite(update_obs_norm(params["obs_norm"], traj.obs),
                                                            params["obs_norm"])
+    lr_metrics = {}
+    if config.target_kl is not None:
+      lr_metrics["learning_rate"] = adaptive_learning_rate(opt_state)
+      opt_state = adapt_learning_rate(config, opt_state, jnp.mean(loss_metrics["approx_kl"]))
     ts = ts.replace(params=new_params, opt_state=opt_state, key=key, update_step=ts.update_step + 1)
 
     episodes = jnp.sum(traj.done)
@@ -390,6 +462,7 @@ def make_train(
         ties=(episodes - wins - losses).astype(jnp.int32),
         reward=jnp.mean(traj.reward),
         log_std=jnp.mean(net["params"]["log_std"]),
+        **lr_metrics,
     )
     return ts, metrics
 

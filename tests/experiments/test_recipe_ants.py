@@ -87,3 +87,22 @@ def test_the_command_stops_resumes_and_saves_its_curve_and_agent(tmp_path, monke
   assert manifest["metadata"]["updates"] == 4 and manifest["metadata"]["training"]["game"].endswith("PointRace")
   other = common[:-2] + ["--run-dir", str(run), "--lr", "1e-3", "--resume"]
   assert recipe.main(other) == 2  # another config
+
+
+def test_the_command_takes_target_kl_into_its_config_and_curve(tmp_path, monkeypatch):
+  """--target-kl is part of the run's identity (absent without it, as before) and its lr is on the curve."""
+  run = tmp_path / "run"
+  common = ["--game", "tests.ppo.toy_game:PointRace", "--dense-key", "reward/progress", "--preset", "smoke",
+            "--updates", "4", "--chunk", "2", "--run-dir", str(run), "--lr", "3e-2"]
+  parse = lambda argv: recipe.config_from_args(recipe._parser().parse_args(argv))
+  assert "target_kl" not in parse(common).to_json()["ppo"]
+  with monkeypatch.context() as m:  # a run cut after its first chunk
+    m.setattr(recipe, "run_training", functools.partial(recipe.run_training, num_updates=2))
+    assert recipe.main(common + ["--target-kl", "0.01"]) == 0
+  saved = json.loads((run / "curve.json").read_text())
+  assert saved["config"]["ppo"]["target_kl"] == 0.01 and saved["config"]["ppo"]["kl_lr_factor"] == 1.5
+  assert saved["curve"]["learning_rate"][0][0] == pytest.approx(3e-2)
+  assert recipe.main(common + ["--resume"]) == 2  # without --target-kl: another config
+  assert recipe.main(common + ["--target-kl", "0.01", "--resume"]) == 0
+  lr = json.loads((run / "curve.json").read_text())["curve"]["learning_rate"][0]
+  assert len(lr) == 4 and lr[:2] == saved["curve"]["learning_rate"][0]
