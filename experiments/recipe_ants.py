@@ -24,9 +24,10 @@ Shaping (Bansal et al. 2018, gym_compete agents/ant.py): learner reward = reward
 move), move = forward velocity - 0.5 |a|^2 - 0.5e-3 |clip(cfrc_ext)|^2 + (+1 standing, -1 down), with coef
 annealed linearly from 1 to 0 over `anneal_env_steps` env steps of each env (0: never annealed).
 
-Learning rate. With a constant lr (2e-4 and 3e-4 on the CPU preset) the approx KL per update climbed from
-0.007 to 0.03 (update 500), 0.06 (1000) and 0.083 (1400) while the log std shrank, and the goal rate against
-still fell back from ~55% to 16 of 49 episodes. `--target-kl T` adapts the lr after each update to keep the KL
+Learning rate. With a constant lr (2e-4 and 3e-4 on the CPU preset) the approx KL per update climbed (lr 2e-4,
+C physics: 0.011 over updates 1-100, 0.042 at 701-800, 0.088 at 1401-1500) while the log std shrank, and the
+goal rate against still fell back from 50% (updates 701-900) to 40% (experiments/results/recipe/README.md,
+session 8). `--target-kl T` adapts the lr after each update to keep the KL
 within [T/2, 2T] (lr / 1.5 above, x 1.5 below, clipped to [1e-6, 10 x --lr]; PPOConfig.target_kl); the lr is
 in the checkpointed optimizer state, so --resume goes on with the adapted lr. Recommended: 0.01 to 0.02 (not
 yet measured on the ants; the default stays None, a constant lr, so existing runs resume unchanged).
