@@ -22,7 +22,7 @@ def captured(monkeypatch):
     return 0
 
   monkeypatch.setattr(cli, "_run", fake_run)
-  monkeypatch.setattr(envs, "make", lambda name: None)
+  monkeypatch.setattr(envs, "make", lambda name, physics="mjx": None)
   return seen
 
 
