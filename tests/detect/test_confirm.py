@@ -16,12 +16,17 @@ CONFIG = core.DetectConfig(performing_steps=20, observing_steps=20, reference_ru
 CONFIRM = confirm.ConfirmConfig(replays=16)
 
 
-def _figures(target, trigger):
-  confirmer = confirm.make_confirmer(GAME, target, CONFIG, CONFIRM)
-  detector = core.make_detector(GAME, target, CONFIG)
+def _judges(game, target, config, confirm_config):
+  """(confirmer, detector, [R_arr statistics per condition]) of `target`, references from key 0."""
+  confirmer = confirm.make_confirmer(game, target, config, confirm_config)
+  detector = core.make_detector(game, target, config)
   key = jax.random.PRNGKey(0)
   stats = [anomaly.mad_statistics(jax.jit(detector.reference_returns, static_argnums=2)({}, key, 64))]
-  stats += jax.jit(confirmer.reference)({}, key)
+  return confirmer, detector, stats + list(jax.jit(confirmer.reference)({}, key))
+
+
+def _figures(target, trigger):
+  confirmer, detector, stats = _judges(GAME, target, CONFIG, CONFIRM)
   figures = jax.jit(confirmer.replay)({}, trigger, stats, jax.random.PRNGKey(1))
   # The raw find: the trigger from one start, judged as detection judges a rollout.
   raw, _ = jax.jit(detector.replay_judged)(GAME.reset(jax.random.PRNGKey(2)), {}, trigger,
@@ -149,11 +154,7 @@ FALL_CONFIRM = confirm.ConfirmConfig(replays=32, base_runs=256)
 
 
 def _fall_figures(target, trigger):
-  confirmer = confirm.make_confirmer(STUMBLE, target, FALL, FALL_CONFIRM)
-  detector = core.make_detector(STUMBLE, target, FALL)
-  key = jax.random.PRNGKey(0)
-  stats = [anomaly.mad_statistics(jax.jit(detector.reference_returns, static_argnums=2)({}, key, 64))]
-  stats += jax.jit(confirmer.reference)({}, key)
+  confirmer, _, stats = _judges(STUMBLE, target, FALL, FALL_CONFIRM)
   replay = jax.jit(confirmer.replay)
   base, runs = confirm.base_shares(replay, {}, stats, jax.random.PRNGKey(5), STUMBLE.act_dim, FALL_CONFIRM,
                                    FALL.performing_steps)
