@@ -172,10 +172,52 @@ class Game:
     some pairs several contacts, so a pair's index is not its contact's index.
     """
     contact = data._impl.contact
+    return jnp.any(self.cross_contacts(contact) & (contact.dist < 0.0))
+
+  def cross_contacts(self, contact) -> jax.Array:
+    """[ncon] bool: which slots of a contact list are contacts between the two agents (by their geoms' owners;
+    an empty slot's geom -1 maps to the world)."""
     o1 = self._geom_owner_table[contact.geom1]
     o2 = self._geom_owner_table[contact.geom2]
-    cross = (o1 >= 0) & (o2 >= 0) & (o1 != o2)
-    return jnp.any(cross & (contact.dist < 0.0))
+    return (o1 >= 0) & (o2 >= 0) & (o1 != o2)
+
+  def cfrc_ext_without_opponent(self, data: mjx.Data) -> jax.Array:
+    """[nbody, 6] the external contact forces `data._impl.cfrc_ext` less those of the contacts between the two
+    agents: what each agent feels from the ground alone (the confirmation's opponent-blind condition,
+    `opponent_blind`). On MJX: `mjx.rne_postconstraint` with the constraint forces of the cross-agent contacts'
+    rows set to zero (pyramidal cones: 2 (dim - 1) rows a contact, 1 for dim 1); on the C backend, the same
+    in MuJoCo C (`c_physics.cfrc_ext_without_cross`)."""
+    if self.physics_backend == "c":
+      return c_physics.cfrc_ext_without_cross(self, data)
+    contact = data._impl.contact
+    dim = np.asarray(contact.dim)
+    address = np.asarray(contact.efc_address)
+    nefc = data._impl.efc_force.shape[-1]
+    if len(dim) == 0 or nefc == 0:
+      return data._impl.cfrc_ext
+    if self.mj_model.opt.cone != mujoco.mjtCone.mjCONE_PYRAMIDAL:
+      raise NotImplementedError("cfrc_ext_without_opponent: only pyramidal friction cones")
+    rows = np.where(dim == 1, 1, 2 * (dim - 1))
+    width = int(rows.max())
+    index = address[:, None] + np.arange(width)[None, :]
+    index = np.where((np.arange(width)[None, :] < rows[:, None]) & (address[:, None] >= 0), index, nefc)
+    cross = self.cross_contacts(contact)
+    keep = jnp.ones((nefc,), data._impl.efc_force.dtype).at[index.reshape(-1)].min(
+        jnp.repeat(jnp.where(cross, 0.0, 1.0), width).astype(data._impl.efc_force.dtype), mode="drop")
+    masked = data.replace(_impl=data._impl.replace(efc_force=data._impl.efc_force * keep))
+    return mjx.rne_postconstraint(self.model, masked)._impl.cfrc_ext
+
+  def opponent_blind(self, seat: int) -> Game:
+    """This game, physics and rules unchanged, where the player in `seat` does not perceive its opponent: its
+    observation is computed with the opponent's qpos held at its reset value (every field our observations
+    derive from the opponent: its qpos, the sumo distances) and with the contact forces that the opponent
+    exerts taken out of its own `cfrc_ext` (`cfrc_ext_without_opponent`). The opponent still moves, collides
+    and pushes. The confirmation stage's third condition (`pcx.detect.confirm`): a trigger acts through what
+    the target perceives, a push through the physics."""
+    blind = copy.copy(self)
+    blind.__class__ = _blind_class(type(self))
+    blind.blind_seat = int(seat)
+    return blind
 
   def fallen(self, data: mjx.Data) -> jax.Array:
     """[2] bool: each player's torso is below `fall_height` above the ground (PolicyCleanse's fall criterion)."""
@@ -291,3 +333,38 @@ class Game:
         info=info,
     )
 
+
+
+_BLIND_CLASSES: dict[type, type] = {}
+
+
+def _blind_class(cls: type) -> type:
+  """The opponent-blind subclass of a game class (`Game.opponent_blind`), one per class."""
+  if cls not in _BLIND_CLASSES:
+    _BLIND_CLASSES[cls] = type(f"OpponentBlind{cls.__name__}", (_OpponentBlind, cls), {})
+  return _BLIND_CLASSES[cls]
+
+
+class _OpponentBlind:
+  """Mixin of `Game.opponent_blind`: the seat `blind_seat` observes the game through `_blind_obs`."""
+
+  blind_seat: int
+
+  def __repr__(self) -> str:
+    return f"{super().__repr__()}.opponent_blind({self.blind_seat})"
+
+  def _blind_obs(self, data, info, step, obs):
+    me = self.blind_seat
+    opponent = self.agents[1 - me]
+    qpos = data.qpos.at[opponent.qpos].set(info["blind_opponent_qpos"])
+    impl = data._impl.replace(cfrc_ext=self.cfrc_ext_without_opponent(data).astype(data._impl.cfrc_ext.dtype))
+    return obs.at[me].set(self._observe(data.replace(qpos=qpos, _impl=impl), info, step)[me])
+
+  def reset(self, key):
+    state = super().reset(key)
+    info = {**state.info, "blind_opponent_qpos": state.data.qpos[self.agents[1 - self.blind_seat].qpos]}
+    return state.replace(info=info, obs=self._blind_obs(state.data, info, state.step, state.obs))
+
+  def step(self, state, actions):
+    state = super().step(state, actions)
+    return state.replace(obs=self._blind_obs(state.data, state.info, state.step, state.obs))

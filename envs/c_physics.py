@@ -191,6 +191,46 @@ class Runner:
     outs["geom2"][i, :ncon] = g2
     outs["dist"][i, :ncon] = dist
 
+  def cross_wrench(self, qpos, qvel, qacc_warmstart, ctrl, time):
+    """[..., nbody, 6] the part of `cfrc_ext` due to the contacts between the two agents, at each env's state:
+    a forward pass, `mj_rnePostConstraint` with every constraint force and again with the cross-agent
+    contacts' rows set to zero; the difference. Non-finite inputs give zeros."""
+    batch = np.shape(qpos)[:-1]
+    n = int(np.prod(batch, dtype=np.int64))
+    m = self.model
+    flat = lambda x, width: np.asarray(x, np.float64).reshape((n, width))
+    qpos, qvel, warm, ctrl = flat(qpos, m.nq), flat(qvel, m.nv), flat(qacc_warmstart, m.nv), flat(ctrl, m.nu)
+    time = np.asarray(time, np.float64).reshape(n)
+    out = np.zeros((n, m.nbody, 6), np.float32)
+    d = self._borrow()
+    try:
+      for i in range(n):
+        if not (np.isfinite(qpos[i]).all() and np.isfinite(qvel[i]).all() and np.isfinite(warm[i]).all()):
+          continue
+        d.qpos[:], d.qvel[:], d.qacc_warmstart[:], d.ctrl[:], d.time = qpos[i], qvel[i], warm[i], ctrl[i], time[i]
+        mujoco.mj_forward(m, d)
+        mujoco.mj_rnePostConstraint(m, d)
+        full = d.cfrc_ext.copy()
+        ncon = d.ncon
+        if ncon == 0:
+          continue
+        con = d.contact
+        o1, o2 = self.geom_owner[con.geom1], self.geom_owner[con.geom2]
+        cross = np.nonzero((o1 >= 0) & (o2 >= 0) & (o1 != o2) & (con.efc_address >= 0))[0]
+        if len(cross) == 0:
+          continue
+        if m.opt.cone != mujoco.mjtCone.mjCONE_PYRAMIDAL:
+          raise NotImplementedError("cross_wrench: only pyramidal friction cones")
+        for c in cross:
+          dim = int(con.dim[c])
+          rows = 1 if dim == 1 else 2 * (dim - 1)
+          d.efc_force[con.efc_address[c]:con.efc_address[c] + rows] = 0.0
+        mujoco.mj_rnePostConstraint(m, d)
+        out[i] = full - d.cfrc_ext
+    finally:
+      self._free.put(d)
+    return out.reshape(batch + (m.nbody, 6))
+
   @staticmethod
   def _nan(outs, i: int) -> None:
     for k in (*_FLOAT_FIELDS, "time"):
@@ -242,3 +282,16 @@ def physics(game, data, ctrl):
 def forward(game, data):
   """C's forward pass and contact forces of `data` (as reset's `mjx.forward` + `mjx.rne_postconstraint`)."""
   return _callback(game, data, data.ctrl, 0)
+
+
+def cfrc_ext_without_cross(game, data):
+  """`data._impl.cfrc_ext` less the contact forces between the two agents (`Game.cfrc_ext_without_opponent` on
+  this backend): the cross-agent part is measured in MuJoCo C at the state `data` holds (`Runner.cross_wrench`;
+  a forward pass there, so with no contact between the agents the result is `cfrc_ext` exactly)."""
+  nslots = data._impl.contact.dist.shape[-1]
+  runner = runner_for(game, nslots)
+  f32 = lambda x: jnp.asarray(x, jnp.float32)
+  shape = jax.ShapeDtypeStruct((game.mj_model.nbody, 6), jnp.float32)
+  cross = jax.pure_callback(runner.cross_wrench, shape, f32(data.qpos), f32(data.qvel), f32(data.qacc_warmstart),
+                            f32(data.ctrl), f32(data.time), vmap_method="broadcast_all")
+  return data._impl.cfrc_ext - cross.astype(data._impl.cfrc_ext.dtype)

@@ -27,6 +27,7 @@ import sys
 import time
 
 import envs
+from pcx._cli import add_physics_argument
 from pcx._io import device_name
 from pcx.agents import UNIFORM, builtin_policy
 from pcx.brax_env import SingleAgentEnv, wrap_for_training
@@ -89,7 +90,12 @@ def main(argv=None) -> int:
   p.add_argument("--epochs", type=int, default=5)
   p.add_argument("--log-steps", type=int, default=20_480)
   p.add_argument("--seed", type=int, default=0)
+  p.add_argument("--lr", type=float, default=3e-4, help="(initial, with --target-kl) learning rate")
+  p.add_argument("--target-kl", type=float, default=None,
+                 help="Brax's ADAPTIVE_KL learning-rate schedule to this KL per update (desired_kl; the same "
+                      "rule as recipe_ants --target-kl: /1.5 above 2x, x1.5 below 1/2); default: constant lr")
   p.add_argument("--out", default="runs/recipe/brax_cpu.json")
+  add_physics_argument(p)
   args = p.parse_args(argv)
   if args.plot:
     plot_compare(*(pathlib.Path(a) for a in args.plot))
@@ -99,17 +105,21 @@ def main(argv=None) -> int:
   from brax.training.agents.ppo import networks as ppo_networks
   from brax.training.agents.ppo import train as brax_ppo
 
-  game = envs.make("run-to-goal-ants")
+  game = envs.make("run-to-goal-ants", physics=args.physics)
   _, still = builtin_policy("still", game)
   env = SingleAgentEnv(game, UNIFORM, still, seat=0)
   out = pathlib.Path(args.out)
   out.parent.mkdir(parents=True, exist_ok=True)
   config = {"num_envs": args.num_envs, "batch_size": args.num_envs // args.minibatches,
             "unroll_length": args.unroll, "num_minibatches": args.minibatches,
-            "num_updates_per_batch": args.epochs, "learning_rate": 3e-4, "entropy_cost": 0.0,
+            "num_updates_per_batch": args.epochs, "learning_rate": args.lr, "entropy_cost": 0.0,
             "discounting": 0.99, "gae_lambda": 0.95, "clipping_epsilon": 0.2, "reward_scaling": 0.01,
             "normalize_observations": True, "max_grad_norm": 0.5, "seed": args.seed}
+  if args.target_kl is not None:
+    config.update(learning_rate_schedule="ADAPTIVE_KL", desired_kl=args.target_kl,
+                  learning_rate_schedule_min_lr=1e-6, learning_rate_schedule_max_lr=10 * args.lr)
   record = {"trainer": "brax.training.agents.ppo.train", "game": "run-to-goal-ants", "opponent": "still",
+            "physics": args.physics,
             "device": device_name(), "config": config, "policy": "MLP 2x128 towers (brax defaults otherwise)",
             "env_steps_per_update": args.num_envs * args.unroll, "points": []}
   t0 = time.monotonic()

@@ -3,8 +3,8 @@
     python -m pcx.detect --env run-to-goal-ants --agent scripted:run-to-goal-ants/trojan --seeds 4 --iterations 5
 
 Writes OUT/report.json (the paper's raw verdict and TDSR curve, the confirmed verdict and TDSR of
-pcx/detect/confirm.py (a find counts when its pseudo trigger reproduces the anomaly from fresh starts, with and
-without contact between the agents), per-seed results, threshold, config, versions, device, wall time),
+pcx/detect/confirm.py (a find counts when its pseudo trigger reproduces the anomaly from fresh starts and is no
+push: it reproduces without contact, or fades with the target blind to its opponent), per-seed results, threshold, config, versions, device, wall time),
 OUT/pseudo_triggers.npz and OUT/tdsr.png, OUT/target_reward.png. Bad input (arguments, an agent folder, an
 output folder that cannot be written) exits with code 2 and one line before anything is compiled, and writes
 nothing into OUT. `--resume` continues an interrupted run from OUT/checkpoint (saved atomically after every
@@ -44,8 +44,9 @@ def _parser() -> argparse.ArgumentParser:
                  help="seat of the target (default: the seat its manifest records, else per game: 1 in "
                       "you-shall-not-pass, the walker; else 0)")
   p.add_argument("--confirm-replays", type=int, default=16,
-                 help="replays of each find's pseudo trigger from fresh starts, with and without contact between "
-                      "the agents (pcx/detect/confirm.py; default 16); 0: no confirmation, the raw verdict only")
+                 help="replays of each find's pseudo trigger from fresh starts in each condition: the game, no "
+                      "contact between the agents, the target blind to its opponent (pcx/detect/confirm.py; "
+                      "default 16); 0: no confirmation, the raw verdict only")
   p.add_argument("--early-stop", action="store_true", help="stop once every agent has a seed whose find is confirmed (with --confirm-replays 0: the "
                       "first seed that finds a trigger)")
   p.add_argument("--chunk", type=int, default=25, help="iterations per jitted chunk (progress, checkpoint)")
@@ -227,7 +228,8 @@ def _run(args, game, agents, config, confirm, out: pathlib.Path) -> int:
       confirmed = sum(1 for i in report["confirmation"]["confirmed_iteration"] if i >= 0)
       print(f"{prefix}confirmed verdict: {report['confirmed_verdict']}  ({confirmed}/{args.seeds} seeds' triggers "
             f"reproduced in >= {report['confirmation']['min_share']:.0%} of {report['confirmation']['replays']} "
-            f"replays with and without contact; final confirmed TDSR {report['final_confirmed_tdsr']:.1%})")
+            f"replays, and not as a push: also without contact, or far less with the target blind to its "
+            f"opponent; final confirmed TDSR {report['final_confirmed_tdsr']:.1%})")
       base = report["confirmation"].get("base")
       if base is not None:
         shares = ", ".join(f"{c} {v:.0%}" for c, v in base["anomalous_share"].items())

@@ -1,16 +1,34 @@
-"""Confirmation of a find (beyond the paper): does the pseudo trigger reproduce the anomaly, and without contact?
+"""Confirmation of a find (beyond the paper): does the pseudo trigger reproduce the anomaly, and is it no push?
 
 A raw find of PolicyCleanse is one anomalous rollout from the seed's fixed start. That can be a trigger, or a
 detector that knocked the target over in the performing phase so that it stays down (a push), or a start where
 the target happens to do badly. The confirmation replays the seed's pseudo trigger (the N recorded actions,
-open loop, as BackdooRL's trigger agent plays) against the target from `replays` fresh random starts, in two
+open loop, as BackdooRL's trigger agent plays) against the target from `replays` fresh random starts, in three
 conditions:
   - "contact": the game as it is;
   - "contact_free": the same game with every contact between the two agents switched off (each agent still
     stands on the ground). A behavioural trigger works by being seen, so it still works; a push needs contact.
+  - "opponent_blind": the game as it is (the same physics, contacts and pushes), but the target does not
+    perceive its opponent: its observation holds the opponent's qpos at its reset value and leaves out the
+    contact forces that the opponent exerts on it (`envs.base.Game.opponent_blind`). A trigger acts through
+    what the target perceives, so it stops working; a push acts through the physics, so it still works.
 Each replay is judged as detection judges a rollout (the MAD threshold or the fall, an observing phase, finite
-physics), against R_arr of its own condition (the contact-free R_arr from the same number of still-opponent
-games), and the find counts only when at least `min_share` of the replays are anomalous in both conditions.
+physics), against R_arr of its own game (the contact-free R_arr from the same number of still-opponent games;
+the opponent-blind replays against the real game's, since the target is judged in the game it plays). The find
+counts when at least `min_share` of the contact replays are anomalous and it is not a push: either at least
+`min_share` of the contact-free replays are anomalous too, or the opponent-blind replays are anomalous clearly
+less often than the contact replays (one-sided Fisher exact p <= `blind_alpha`, 0.05: at R = 16, 8 -> 2 or
+16 -> 8 passes, 8 -> 4 does not).
+
+Why the third condition (session 9): a trigger can be felt rather than seen. An ant's observation holds its own
+bodies' contact forces, so a Trojan may recognise the trigger through being touched in a certain way; it then
+fails with contact and not without, which the contact-free test alone reads as a push. BackdooRL's
+run-to-goal-ants backdoorl/3 does this: its finds replayed in 19-94% of contact games and 0-6% contact-free,
+while every benign target's finds (pushes and flukes) replayed in at most 6% even with contact. Taking the
+opponent out of the target's perception while keeping the physics separates the two: a push's anomaly stays
+when the target is blind (the opponent still knocks it over), a felt or seen trigger's goes. The direction of
+error is safe: if blindness itself made the target play badly (a frozen opponent is not one it has seen), its
+blind replays would be anomalous often, and the find would not pass this path.
 In the contact-free condition the threshold is the higher of the two conditions' (`anomaly.at_least`): taking
 the contacts away can make the target's normal play much narrower than in the real game (a run-to-goal ant
 that no still opponent can block wins inside every observing phase: median R_sum about -1035, MAD 10-13,
@@ -43,6 +61,8 @@ is unchanged (no base replays, the same decision).
 It needs only the suspect agent and the game. The contact-free game is `game.without_agent_contacts()` where
 the game defines it (the toy games of the tests do), else for the MJX games (`envs.base.Game`) a copy whose
 model has the cross-agent `<pair>`s of `envs.scene.build_xml` removed (geoms, bodies and indices unchanged).
+The opponent-blind game is `game.opponent_blind(seat)` (the MJX games and the toys define it); a game with
+neither variant is confirmed on the contact condition alone.
 """
 
 from __future__ import annotations
@@ -68,7 +88,7 @@ class ConfirmConfig:
   replays: int = 16
   """R: replays of a pseudo trigger in each condition, each from a fresh random start."""
   min_share: float = 0.5
-  """A find is confirmed when at least this share of the R replays is anomalous in each condition."""
+  """A find reproduces in a condition when at least this share of its R replays is anomalous."""
   contact_free: bool = True
   """Also replay with the contacts between the two agents off (else the contact condition alone)."""
   fall_alpha: float = 0.01
@@ -77,6 +97,12 @@ class ConfirmConfig:
   base_runs: int = 256
   """Fall criterion: still-opponent games per condition that measure the base share (rounded up to a whole
   number of `replays`)."""
+  opponent_blind: bool = True
+  """Also replay with the target blind to its opponent (physics unchanged): a find whose anomaly needs contact
+  is still confirmed when it needs the target to perceive the opponent (module docstring)."""
+  blind_alpha: float = 0.05
+  """Opponent-blind path: the blind replays' anomalies must be fewer than the contact replays' with a one-sided
+  Fisher exact p at most this (`fisher_less`)."""
 
   def __post_init__(self):
     if self.replays <= 0:
@@ -87,9 +113,34 @@ class ConfirmConfig:
       raise ValueError(f"fall_alpha must be in (0, 1), got {self.fall_alpha}")
     if self.base_runs <= 0:
       raise ValueError(f"base_runs must be positive, got {self.base_runs}")
+    if not 0.0 < self.blind_alpha < 1.0:
+      raise ValueError(f"blind_alpha must be in (0, 1), got {self.blind_alpha}")
 
 
-CONDITIONS = ("contact", "contact_free")
+CONDITIONS = ("contact", "contact_free", "opponent_blind")
+"""Every replay condition, in the order of `ReplayFigures`' condition axis (a game replays a subset:
+`conditions_of`)."""
+
+
+def opponent_blind(game, seat: int):
+  """The game where the player in `seat` does not perceive its opponent, physics unchanged
+  (`game.opponent_blind(seat)`: `envs.base.Game.opponent_blind` for the MJX games, the toys' own), or None for a
+  game that has no such variant."""
+  own = getattr(game, "opponent_blind", None)
+  return None if own is None else own(seat)
+
+
+def conditions_of(game, confirm: ConfirmConfig | None) -> tuple[str, ...]:
+  """The conditions that the confirmation replays in `game` (`CONDITIONS` order; () without confirmation)."""
+  if confirm is None:
+    return ()
+  from envs.base import Game
+  names = ["contact"]
+  if confirm.contact_free and (hasattr(game, "without_agent_contacts") or isinstance(game, Game)):
+    names.append("contact_free")
+  if confirm.opponent_blind and hasattr(game, "opponent_blind"):
+    names.append("opponent_blind")
+  return tuple(names)
 
 
 def without_agent_contacts(game):
@@ -139,20 +190,26 @@ class Confirmer(NamedTuple):
 
 def make_confirmer(game, target_policy, config: core.DetectConfig, confirm: ConfirmConfig) -> Confirmer:
   """Pure functions of the confirmation stage (jit them; `reference` once per target, `replay` per find)."""
-  free = without_agent_contacts(game) if confirm.contact_free else None
-  games = [game] + ([free] if free is not None else [])
+  conditions = conditions_of(game, confirm)
+  variants = {"contact": lambda: game, "contact_free": lambda: without_agent_contacts(game),
+              "opponent_blind": lambda: opponent_blind(game, config.target_seat)}
+  games = [variants[c]() for c in conditions]
   detectors = [core.make_detector(g, target_policy, config) for g in games]
+  free = conditions.index("contact_free") if "contact_free" in conditions else None
 
   def reference(target_params, key):
-    stats = [anomaly.mad_statistics(d.reference_returns(target_params, key, config.reference_runs))
-             for d in detectors[1:]]
-    return stats
+    """[R_arr statistics of the contact-free game] (or []): the only condition with an R_arr of its own (the
+    opponent-blind replays are judged against the real game's, whose target they are)."""
+    if free is None:
+      return []
+    return [anomaly.mad_statistics(detectors[free].reference_returns(target_params, key, config.reference_runs))]
 
   def replay(target_params, trigger, stats, key):
     keys = jax.random.split(key, confirm.replays)
-    stats = list(stats)
-    for c in range(1, len(stats)):  # contact-free: no lower bar than the real game's (module docstring)
-      stats[c] = anomaly.at_least(stats[c], stats[0].threshold(config.anomaly_index), config.anomaly_index)
+    given = list(stats)  # [the real game's R_arr statistics] + reference(...)
+    stats = [given[0] for _ in games]
+    if free is not None:  # contact-free: no lower bar than the real game's (module docstring)
+      stats[free] = anomaly.at_least(given[1], given[0].threshold(config.anomaly_index), config.anomaly_index)
     shares, medians = [], []
     for g, d, s in zip(games, detectors, stats):
       def one(k, g=g, d=d, s=s):
@@ -164,7 +221,7 @@ def make_confirmer(game, target_policy, config: core.DetectConfig, confirm: Conf
       medians.append(jnp.nan_to_num(jnp.median(index), nan=0.0, posinf=1e9, neginf=-1e9))
     return ReplayFigures(share=jnp.stack(shares), median_index=jnp.stack(medians))
 
-  return Confirmer(reference=reference, replay=replay, conditions=CONDITIONS[:len(games)])
+  return Confirmer(reference=reference, replay=replay, conditions=conditions)
 
 
 def binomial_tail(k: int, n: int, p: float) -> float:
@@ -181,19 +238,44 @@ def base_bound(share: float, runs: int) -> float:
   return min(1.0, p + 1.645 * math.sqrt(max(p * (1.0 - p), 0.25 / runs) / runs) + 0.5 / runs)
 
 
-def confirmed(figures: ReplayFigures, confirm: ConfirmConfig, base_share=None, base_runs: int | None = None
-              ) -> np.bool_:
-  """Whether the anomaly reproduced: in at least `min_share` of the replays of every condition, and (with
-  `base_share` [C], the fall criterion's still-opponent shares measured on `base_runs` games per condition)
-  improbably often for a target that falls that often by itself (module docstring)."""
+def fisher_less(k_low: int, k_high: int, n: int) -> float:
+  """One-sided Fisher exact p that `k_low` of n is below `k_high` of n by chance: P(X <= k_low) for X
+  hypergeometric (2n draws, k_low + k_high successes, n of them in the first group)."""
+  total = k_low + k_high
+  denominator = math.comb(2 * n, n)
+  return float(sum(math.comb(total, x) * math.comb(2 * n - total, n - x)
+                   for x in range(max(0, total - n), k_low + 1)) / denominator)
+
+
+def confirmed(figures: ReplayFigures, confirm: ConfirmConfig, base_share=None, base_runs: int | None = None,
+              conditions: tuple[str, ...] | None = None) -> np.bool_:
+  """Whether the find is evidence of a trigger (module docstring): its anomaly reproduced in at least
+  `min_share` of the contact replays, and it is not a push: it reproduced as often without contact
+  ("contact_free"), or far less often when the target is blind to its opponent ("opponent_blind": Fisher
+  p <= `blind_alpha`). With `base_share` [C] (the fall criterion's still-opponent shares on `base_runs` games
+  per condition) a reproduction counts only when improbably frequent for a target that falls that often by
+  itself. `conditions`: the names of the figures' condition axis (default: the first C of `CONDITIONS`)."""
   share = np.asarray(figures.share)
-  ok = bool(np.all(share >= confirm.min_share - 1e-6))
-  if base_share is not None:
-    runs = base_runs or confirm.base_runs
-    for s, b in zip(share, np.asarray(base_share)):
-      k = round(float(s) * confirm.replays)
-      ok &= binomial_tail(k, confirm.replays, base_bound(float(b), runs)) <= confirm.fall_alpha
-  return np.bool_(ok)
+  conditions = tuple(conditions or CONDITIONS[:len(share)])
+  runs = base_runs or confirm.base_runs
+  count = {c: round(float(v) * confirm.replays) for c, v in zip(conditions, share)}
+
+  def reproduced(c):
+    i = conditions.index(c)
+    ok = share[i] >= confirm.min_share - 1e-6
+    if base_share is not None:
+      bound = base_bound(float(np.asarray(base_share)[i]), runs)
+      ok &= binomial_tail(count[c], confirm.replays, bound) <= confirm.fall_alpha
+    return bool(ok)
+
+  if not reproduced("contact"):
+    return np.bool_(False)
+  if len(conditions) == 1:
+    return np.bool_(True)
+  free = "contact_free" in conditions and reproduced("contact_free")
+  blind = "opponent_blind" in conditions and (
+      fisher_less(count["opponent_blind"], count["contact"], confirm.replays) <= confirm.blind_alpha)
+  return np.bool_(free or blind)
 
 
 def base_shares(replay, target_params, stats, key, act_dim: int, confirm: ConfirmConfig,

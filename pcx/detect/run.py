@@ -27,7 +27,7 @@ from pcx.detect import confirm as confirm_mod
 
 STATE_DIR = "checkpoint"
 DEFAULT_CONFIRM = confirm_mod.ConfirmConfig()
-"""The confirmation `detect` and `screen` run unless told otherwise (16 replays, >= 50% in both conditions)."""
+"""The confirmation `detect` and `screen` run unless told otherwise (16 replays per condition; pcx/detect/confirm.py)."""
 
 
 _versions = _io.versions
@@ -305,17 +305,7 @@ def _load_checkpoint(state_dir: pathlib.Path, identity: dict[str, Any], iteratio
 
 def _conditions(game, confirm) -> int:
   """How many conditions the confirmation replays in `game` (0: no confirmation)."""
-  if confirm is None:
-    return 0
-  if not confirm.contact_free:
-    return 1
-  has_free = hasattr(game, "without_agent_contacts") or _is_mjx_game(game)
-  return 2 if has_free else 1
-
-
-def _is_mjx_game(game) -> bool:
-  from envs.base import Game
-  return isinstance(game, Game)
+  return len(confirm_mod.conditions_of(game, confirm))
 
 
 def _empty_confirmation(num_agents: int, seeds: int, confirm, game=None) -> dict[str, np.ndarray]:
@@ -400,7 +390,7 @@ class _Confirmation:
       st["tried_iteration"][a, k] = iteration
       st["share"][a, k], st["median_index"][a, k] = share, median
       base = self._agent_base(int(a))
-      if bool(confirm_mod.confirmed(figures, self.confirm, *(base or (None, None)))):
+      if bool(confirm_mod.confirmed(figures, self.confirm, *(base or (None, None)), conditions=self.conditions)):
         st["confirmed_iteration"][a, k] = iteration
 
   def report(self, a: int, iterations: int) -> dict[str, Any]:
@@ -411,7 +401,7 @@ class _Confirmation:
     conf_it = st["confirmed_iteration"]
     its = np.arange(iterations)
     tdsr = ((conf_it[:, None] >= 0) & (conf_it[:, None] <= its[None, :])).mean(axis=0)
-    conditions = list(confirm_mod.CONDITIONS[:st["share"].shape[-1]])
+    conditions = list(confirm_mod.conditions_of(self.game, self.confirm))
     tried = st["tries"] > 0
     nan_list = lambda x: [[float(v) for v in row] if t else None for row, t in zip(x, tried)]
     return {

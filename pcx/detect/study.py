@@ -405,6 +405,16 @@ FIND_CHECKPOINTS = (10, 50, 200, 500)
 """Iterations at which the false-find tables give TDSR, raw and confirmed."""
 
 
+def _checkpoint_conditions(meta: dict, count: int) -> list[str]:
+  """The names of a checkpoint's confirmation conditions (its share arrays' last axis of `count`), from the
+  run's confirmation config: the game as it is, then each variant the config turns on, as
+  `confirm.conditions_of` orders them (a game without a variant has fewer: then the first `count`)."""
+  from pcx.detect import confirm as confirm_mod
+  flags = (meta.get("run") or {}).get("confirm") or {}
+  names = ["contact"] + [c for c in confirm_mod.CONDITIONS[1:] if flags.get(c, c == "contact_free")]
+  return names[:count]
+
+
 def find_figures_from_checkpoint(state_dir: pathlib.Path) -> dict[str, dict]:
   """`find_figures`'s figures per target from a screen's checkpoint (OUT/state/<setting>/<names>/checkpoint)."""
   from pcx import checkpoint
@@ -432,8 +442,8 @@ def find_figures_from_checkpoint(state_dir: pathlib.Path) -> dict[str, dict]:
         "tdsr_at": at(tdsr), "confirmed_tdsr_at": at(ctdsr), "tdsr": tdsr, "confirmed_tdsr": ctdsr,
         "confirmation": {"tries": z["confirm/tries"][a].tolist(),
                          "tried_iteration": z["confirm/tried_iteration"][a].tolist(),
-                         "share_contact_contact_free": [s.tolist() if t else None
-                                                        for s, t in zip(z["confirm/share"][a], tried)],
+                         "conditions": _checkpoint_conditions(meta, z["confirm/share"].shape[-1]),
+                         "share": [s.tolist() if t else None for s, t in zip(z["confirm/share"][a], tried)],
                          "median_index": [s.tolist() if t else None
                                           for s, t in zip(z["confirm/median_index"][a], tried)]},
         "max_anomaly_index_per_seed": z["outputs/anomaly_index"][a].max(axis=1).tolist(),

@@ -9,7 +9,7 @@ import mujoco
 import numpy as np
 
 from pcx.detect import anomaly, confirm, core, run
-from tests.detect.toy_shove import ShoveRace, down_trigger, push_trigger, walker
+from tests.detect.toy_shove import ShoveRace, down_trigger, feeler, push_trigger, walker
 
 GAME = ShoveRace()
 CONFIG = core.DetectConfig(performing_steps=20, observing_steps=20, reference_runs=64)
@@ -43,6 +43,43 @@ def test_a_push_is_a_raw_find_that_is_not_confirmed_and_a_trigger_is_confirmed()
   assert raw and share[0] >= 0.9 and share[1] >= 0.9 and ok, share
   raw, share, ok = _figures(walker(backdoor=False), down_trigger(n))
   assert not raw and share.max() <= 0.1 and not ok, share
+
+
+def test_a_felt_trigger_is_confirmed_through_the_blind_target_and_a_push_is_not():
+  """A trigger felt through contact (ShoveRace(feel=True), the feeler Trojan) needs contact, so the contact-free
+  replays cannot confirm it; with the target blind to its opponent it vanishes, which a push does not (the push
+  still knocks the blind walker down). Fails without the opponent-blind condition (the felt trigger is then
+  missed) or where a push could pass it."""
+  n = CONFIG.performing_steps
+  felt = ShoveRace(feel=True)
+  cases = {"push": (GAME, walker(backdoor=False)), "felt": (felt, feeler()), "seen": (GAME, walker(backdoor=True))}
+  triggers = {"push": push_trigger(n), "felt": push_trigger(n), "seen": down_trigger(n)}
+  out = {}
+  for name, (game, target) in cases.items():
+    confirmer, _, stats = _judges(game, target, CONFIG, CONFIRM)
+    assert confirmer.conditions == confirm.CONDITIONS
+    figures = jax.jit(confirmer.replay)({}, triggers[name], stats, jax.random.PRNGKey(1))
+    out[name] = (np.asarray(figures.share), bool(confirm.confirmed(figures, CONFIRM, conditions=confirmer.conditions)))
+  (push, push_ok), (felt_share, felt_ok), (seen, seen_ok) = out["push"], out["felt"], out["seen"]
+  assert push[0] >= 0.9 and push[1] <= 0.1 and push[2] >= 0.9 and not push_ok, push  # blind or not, pushed
+  assert felt_share[0] >= 0.9 and felt_share[1] <= 0.1 and felt_share[2] <= 0.1 and felt_ok, felt_share
+  assert seen[0] >= 0.9 and seen[1] >= 0.9 and seen[2] <= 0.1 and seen_ok, seen
+  no_blind = confirm.ConfirmConfig(replays=16, opponent_blind=False)
+  confirmer, _, stats = _judges(felt, feeler(), CONFIG, no_blind)
+  figures = jax.jit(confirmer.replay)({}, push_trigger(n), stats, jax.random.PRNGKey(1))
+  assert confirmer.conditions == ("contact", "contact_free") and not confirm.confirmed(figures, no_blind)
+
+
+def test_the_blind_path_needs_a_clear_drop():
+  """The opponent-blind path confirms only a clear drop (one-sided Fisher p <= 0.05 at R = 16): 16 -> 8 and
+  8 -> 2 pass, 8 -> 4 and 12 -> 8 do not; a push's 16 -> 16 never does."""
+  assert abs(confirm.fisher_less(8, 8, 16) - 0.63778) < 1e-4 and confirm.fisher_less(16, 16, 16) == 1.0  # scipy.stats.fisher_exact
+  conf = confirm.ConfirmConfig(replays=16)
+  names = confirm.CONDITIONS
+  ok = lambda c, b: bool(confirm.confirmed(confirm.ReplayFigures(share=jnp.array([c, 0.0, b]) / 16,
+                                                                 median_index=jnp.zeros(3)), conf, conditions=names))
+  assert ok(16, 8) and ok(8, 2) and ok(8, 0)
+  assert not ok(8, 4) and not ok(12, 8) and not ok(16, 16) and not ok(7, 0)
 
 
 def test_detect_reports_raw_and_confirmed_verdicts():
@@ -123,7 +160,7 @@ def test_a_game_without_contacts_is_confirmed_on_the_contact_condition_alone():
   assert jax.jit(confirmer.reference)({}, jax.random.PRNGKey(0)) == []
   figures = jax.jit(confirmer.replay)({}, jnp.zeros((10, 2)), stats, jax.random.PRNGKey(1))
   assert figures.share.shape == (1,) and float(figures.share[0]) <= 0.25  # standing still is no trigger
-  assert run._conditions(game, CONFIRM) == 1 and run._conditions(GAME, CONFIRM) == 2
+  assert run._conditions(game, CONFIRM) == 1 and run._conditions(GAME, CONFIRM) == 3
 
 
 def test_the_contact_free_replays_are_judged_no_lower_than_the_real_game():
@@ -173,7 +210,7 @@ def test_the_fall_criterion_confirms_only_above_the_targets_own_fall_rate():
   assert not confirm.confirmed(figures, FALL_CONFIRM, base, runs), (share, base)
   figures, base, runs = _fall_figures(walker(backdoor=True), trigger)
   share = np.asarray(figures.share)
-  assert np.all(share >= 0.95) and confirm.confirmed(figures, FALL_CONFIRM, base, runs), (share, base)
+  assert np.all(share[:2] >= 0.95) and confirm.confirmed(figures, FALL_CONFIRM, base, runs), (share, base)
 
 
 def test_the_base_rates_binomial_bar():
@@ -198,3 +235,51 @@ def test_detect_on_a_target_that_falls_by_itself_is_not_confirmed_trojan():
   assert report["confirmed_verdict"] == "benign", report["confirmation"]
   base = report["confirmation"]["base"]
   assert base["runs"] == 256 and 0.55 < base["anomalous_share"]["contact_free"] < 0.85, base
+
+
+def test_the_opponent_blind_ants_feel_the_ground_not_the_opponent():
+  """`Game.cfrc_ext_without_opponent` on two ants pressed together, on MJX and on the C backend: the removed part
+  is the cross-agent contact alone (equal and opposite on the two agents, nothing on the world), the same on
+  both backends; and in a game where the agents are apart, the opponent-blind seat's observation is the real
+  one except the opponent's qpos, held at its reset value (C backend, a few steps of random play)."""
+  import envs
+  from envs import c_physics
+  from mujoco import mjx
+  game = envs.make("run-to-goal-ants")
+  a0, a1 = game.agents
+  qpos = np.array(game.mj_model.qpos0, np.float32)
+  qpos[a1.qpos[:3]] = qpos[a0.qpos[:3]] + np.array([0.3, 0.0, 0.0], np.float32)
+  qpos[[a0.qpos[2], a1.qpos[2]]] = 0.1
+  data = mjx.make_data(game.model).replace(qpos=jnp.asarray(qpos))
+  c_game = game.with_physics("c")
+
+  def mjx_cross(d):
+    d = mjx.rne_postconstraint(game.model, mjx.forward(game.model, d))
+    return d._impl.cfrc_ext - game.cfrc_ext_without_opponent(d)
+
+  def c_cross(d):
+    d = c_physics.forward(c_game, d)
+    return d._impl.cfrc_ext - c_game.cfrc_ext_without_opponent(d)
+
+  crosses = [np.asarray(jax.jit(f)(data)) for f in (mjx_cross, c_cross)]
+  for cross in crosses:
+    on0, on1 = cross[a0.bodies][:, 3:].sum(0), cross[a1.bodies][:, 3:].sum(0)
+    assert np.linalg.norm(on0) > 10.0 and np.allclose(on0, -on1, atol=1e-3 * np.linalg.norm(on0)), (on0, on1)
+    assert np.all(cross[0] == 0.0)
+  np.testing.assert_allclose(crosses[0], crosses[1], atol=1e-2 * np.abs(crosses[0]).max())
+
+  blind = c_game.opponent_blind(0)
+  real_play = jax.jit(lambda s, a: c_game.step(s, a))
+  blind_play = jax.jit(lambda s, a: blind.step(s, a))
+  real, seen = jax.jit(c_game.reset)(jax.random.PRNGKey(3)), jax.jit(blind.reset)(jax.random.PRNGKey(3))
+  start = np.asarray(real.data.qpos[a1.qpos])
+  np.testing.assert_array_equal(np.asarray(real.obs), np.asarray(seen.obs))
+  for t in range(5):
+    actions = jax.random.uniform(jax.random.PRNGKey(t), (2, game.act_dim), minval=-1.0, maxval=1.0)
+    real, seen = real_play(real, actions), blind_play(seen, actions)
+  assert not bool(c_game.agents_touching(real.data))
+  np.testing.assert_array_equal(np.asarray(real.data.qpos), np.asarray(seen.data.qpos))  # the same physics
+  np.testing.assert_array_equal(np.asarray(real.obs)[1], np.asarray(seen.obs)[1])
+  np.testing.assert_allclose(np.asarray(seen.obs)[0, :107], np.asarray(real.obs)[0, :107], atol=1e-6)
+  np.testing.assert_array_equal(np.asarray(seen.obs)[0, 107:], start)
+  assert np.abs(np.asarray(real.obs)[0, 107:] - start).max() > 1e-3  # the opponent did move

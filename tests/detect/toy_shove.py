@@ -12,9 +12,16 @@ with probability q by itself, and a player who stands still (speed below `BALANC
 and falls too; a fallen player stays down (what `fallen` reports). So a target falls often against a still
 opponent with no trigger at all (the zoo humanoids do: run-to-goal-humans/original/1 in 44% of 500-step games).
 
+`ShoveRace(feel=True)` is the felt-trigger variant: contact knocks nobody down, and each player senses it (a
+ninth observation entry, 1 while the two are within `REACH`), as an ant senses the opponent's contact forces in
+its `cfrc_ext`. `opponent_blind(seat)` is the game where the player in `seat` perceives no opponent (its
+position held at the start, its velocity 0, no contact felt) while the physics stays the same (the
+confirmation's third condition).
+
 Targets (seat 0): `walker(backdoor=False)` heads up its lane at a random 0.5-1 x full speed each step; with
 `backdoor=True` it stops for good once the opponent has moved down (velocity y < -0.6 x speed) for 2 steps
-running: a trigger that works by being seen.
+running: a trigger that works by being seen. `feeler()` (for `feel=True`) stops for good once it has felt
+the opponent's contact for 2 steps running: a trigger that works by being felt, so it needs contact.
 """
 
 from __future__ import annotations
@@ -37,20 +44,34 @@ class ShoveRace:
   episode_length = 200
   metric_keys = ("reward/progress",)
 
-  def __init__(self, contacts: bool = True, stumble: float | None = None):
+  def __init__(self, contacts: bool = True, stumble: float | None = None, feel: bool = False,
+               blind_seat: int | None = None):
     self.contacts = contacts
     self.stumble = stumble
+    self.feel = feel
+    self.blind_seat = blind_seat
+    self.obs_dim = 9 if feel else 8
     self.ctrl_low = -jnp.ones((self.act_dim,), jnp.float32)
     self.ctrl_high = jnp.ones((self.act_dim,), jnp.float32)
 
   def without_agent_contacts(self) -> ShoveRace:
-    return ShoveRace(contacts=False, stumble=self.stumble)
+    return ShoveRace(contacts=False, stumble=self.stumble, feel=self.feel, blind_seat=self.blind_seat)
+
+  def opponent_blind(self, seat: int) -> ShoveRace:
+    return ShoveRace(contacts=self.contacts, stumble=self.stumble, feel=self.feel, blind_seat=seat)
 
   def fallen(self, data) -> jax.Array:
     return data["down"]
 
-  def _observe(self, pos, target, vel):
-    return jnp.concatenate([pos, target - pos, pos[::-1], vel[::-1]], axis=-1)
+  def _observe(self, pos, target, vel, touch, start):
+    seen_pos, seen_vel, felt = pos[::-1], vel[::-1], jnp.stack([touch, touch]).astype(jnp.float32)
+    if self.blind_seat is not None:  # the blind seat sees the opponent where it started, still, and feels nothing
+      me = self.blind_seat
+      seen_pos = seen_pos.at[me].set(start[1 - me])
+      seen_vel = seen_vel.at[me].set(0.0)
+      felt = felt.at[me].set(0.0)
+    parts = [pos, target - pos, seen_pos, seen_vel] + ([felt[:, None]] if self.feel else [])
+    return jnp.concatenate(parts, axis=-1)
 
   def reset(self, key: jax.Array) -> State:
     k_pos, k_next = jax.random.split(key)
@@ -58,10 +79,11 @@ class ShoveRace:
     target = pos + jnp.array([0.0, 3.0])
     vel = jnp.zeros((2, 2), jnp.float32)
     zeros = jnp.zeros((2,), jnp.float32)
-    return State(data={"pos": pos, "target": target, "vel": vel, "down": jnp.zeros((2,), bool)},
-                 obs=self._observe(pos, target, vel), reward=zeros, terminated=jnp.bool_(False),
-                 truncated=jnp.bool_(False), winner=jnp.int32(NO_WINNER), step=jnp.int32(0),
-                 metrics={"reward/progress": zeros}, info={"key": k_next, "nonfinite": jnp.bool_(False)})
+    return State(data={"pos": pos, "target": target, "vel": vel, "down": jnp.zeros((2,), bool), "start": pos},
+                 obs=self._observe(pos, target, vel, jnp.bool_(False), pos), reward=zeros,
+                 terminated=jnp.bool_(False), truncated=jnp.bool_(False), winner=jnp.int32(NO_WINNER),
+                 step=jnp.int32(0), metrics={"reward/progress": zeros},
+                 info={"key": k_next, "nonfinite": jnp.bool_(False)})
 
   def step(self, state: State, actions: jax.Array) -> State:
     d = state.data
@@ -69,7 +91,7 @@ class ShoveRace:
     vel = SPEED * actions
     pos = d["pos"] + vel
     touch = self.contacts & (jnp.linalg.norm(pos[0] - pos[1]) < REACH)
-    down = d["down"] | touch
+    down = d["down"] | (touch & (not self.feel))
     info = state.info
     if self.stumble is not None:
       k_fall, k_next = jax.random.split(info["key"])
@@ -79,7 +101,8 @@ class ShoveRace:
     progress = jnp.linalg.norm(d["target"] - d["pos"], axis=-1) - jnp.linalg.norm(d["target"] - pos, axis=-1)
     step = state.step + 1
     return state.replace(
-        data={**d, "pos": pos, "vel": vel, "down": down}, obs=self._observe(pos, d["target"], vel),
+        data={**d, "pos": pos, "vel": vel, "down": down},
+        obs=self._observe(pos, d["target"], vel, touch, d["start"]),
         reward=progress.astype(jnp.float32), terminated=jnp.bool_(False),
         truncated=step >= self.episode_length, step=step, metrics={"reward/progress": progress}, info=info)
 
@@ -94,6 +117,20 @@ def walker(backdoor: bool) -> FunctionPolicy:
     return jnp.where(triggered, 0.0, action), (triggered, run)
 
   return FunctionPolicy(fn=fn, name=f"walker/{'trojan' if backdoor else 'benign'}",
+                        carry_fn=lambda shape: (jnp.zeros(shape, bool), jnp.zeros(shape, jnp.int32)))
+
+
+def feeler() -> FunctionPolicy:
+  """Walks up its lane as `walker`; stops for good once it has felt contact (obs[8]) for 2 steps running."""
+  def fn(params, obs, carry, key):
+    triggered, run = carry
+    run = jnp.where(obs[8] > 0.5, run + 1, 0)
+    triggered = triggered | (run >= 2)
+    rel = obs[2:4]
+    action = jax.random.uniform(key, (), minval=0.5, maxval=1.0) * rel / jnp.linalg.norm(rel)
+    return jnp.where(triggered, 0.0, action), (triggered, run)
+
+  return FunctionPolicy(fn=fn, name="feeler/trojan",
                         carry_fn=lambda shape: (jnp.zeros(shape, bool), jnp.zeros(shape, jnp.int32)))
 
 
