@@ -275,6 +275,17 @@ def config_from_args(args) -> RecipeConfig:
                       opponent=args.opponent, game=args.game, dense_key=args.dense_key, physics=args.physics)
 
 
+def _same_run(saved: dict | None, config: dict) -> bool:
+  """Whether a checkpoint's config is this run's: equal, except that a run without lr annealing may be
+  extended (`--updates` larger or smaller: the total is then only where the run stops)."""
+  if saved is None:
+    return False
+  strip = lambda c: {**c, "ppo": {k: v for k, v in c["ppo"].items() if k != "num_updates"}}
+  if not config.get("ppo", {}).get("anneal_lr", True) and not saved.get("ppo", {}).get("anneal_lr", True):
+    return strip(saved) == strip(config)
+  return saved == config
+
+
 def main(argv=None) -> int:
   args = _parser().parse_args(argv)
   from pcx import _runtime
@@ -303,7 +314,7 @@ def main(argv=None) -> int:
   seconds: list[float] = []
   evaluations: list[dict[str, Any]] = []
   if args.resume and checkpoint.has_train_state(state_dir):
-    if checkpoint.read_train_state_metadata(state_dir).get("config") != meta["config"]:
+    if not _same_run(checkpoint.read_train_state_metadata(state_dir).get("config"), meta["config"]):
       log(f"recipe_ants: error: {state_dir} was saved with another config")
       return 2
     train_state = load_or_init(trainer, keys[0], state_dir, keys=keys)

@@ -242,9 +242,10 @@ def test_the_opponent_blind_ants_feel_the_ground_not_the_opponent():
   is the cross-agent contact alone (equal and opposite on the two agents, nothing on the world), the same on
   both backends; and in a game where the agents are apart, the opponent-blind seat's observation is the real
   one except the opponent's qpos, held at its reset value (C backend, a few steps of random play)."""
+  from mujoco import mjx
+
   import envs
   from envs import c_physics
-  from mujoco import mjx
   game = envs.make("run-to-goal-ants")
   a0, a1 = game.agents
   qpos = np.array(game.mj_model.qpos0, np.float32)

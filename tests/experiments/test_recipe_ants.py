@@ -106,3 +106,17 @@ def test_the_command_takes_target_kl_into_its_config_and_curve(tmp_path, monkeyp
   assert recipe.main(common + ["--target-kl", "0.01", "--resume"]) == 0
   lr = json.loads((run / "curve.json").read_text())["curve"]["learning_rate"][0]
   assert len(lr) == 4 and lr[:2] == saved["curve"]["learning_rate"][0]
+
+
+def test_a_run_without_lr_annealing_can_be_extended_and_one_with_it_cannot():
+  """`--updates` may change on `--resume` only where it changes nothing but where the run stops: without lr
+  annealing (the recipe's constant or adaptive-KL rate); any other field, or annealing, is another run."""
+  parse = lambda argv: recipe.config_from_args(recipe._parser().parse_args(argv)).to_json()
+  base = ["--game", "tests.ppo.toy_game:PointRace", "--preset", "smoke", "--updates", "4"]
+  saved = parse(base)
+  assert recipe._same_run(saved, parse(base[:-1] + ["10"]))  # extended
+  assert not recipe._same_run(saved, parse(base + ["--lr", "1e-3"]))
+  assert not recipe._same_run(None, saved)
+  annealed = {**saved, "ppo": {**saved["ppo"], "anneal_lr": True}}
+  assert not recipe._same_run(annealed, {**annealed, "ppo": {**annealed["ppo"], "num_updates": 10}})
+  assert recipe._same_run(annealed, annealed)
