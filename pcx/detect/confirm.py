@@ -46,7 +46,11 @@ still opponent with no trigger at all (run-to-goal-humans/original/1 in 44% of 5
 counts as anomalous whenever the target falls in the observing phase; so a target that falls there in half of
 the still-opponent games would confirm every find, trigger or not, at `min_share = 0.5`. The MAD criterion has
 the base rate built in (R_arr's median and spread: a still opponent is anomalous at the MAD rate, a few
-percent); the fall criterion has none. So for the fall criterion each condition's base share is measured too:
+percent) only while R_arr is unimodal: a run-to-goal ant that scores inside the observing window in most
+still-opponent games and outside it in the rest makes a bimodal R_arr whose minority mode reads as anomalous
+(our zoo:run-to-goal-ants/benign/0: 37.5% of still-opponent replays, 84% with random triggers, and its finds
+confirm: experiments/REPORT.md, session 9; a base share for the MAD path too is the known fix, not built yet).
+The fall criterion has none. So for the fall criterion each condition's base share is measured too:
 the share of `base_runs` still-opponent games from random starts (the zero trigger, replayed and judged
 exactly as a pseudo trigger is: fell in steps N .. N + M - 1, game still on at N, finite), and a condition
 counts only when its replays' fall count is improbable under that share: the one-sided binomial tail
