@@ -49,7 +49,7 @@ the base rate built in (R_arr's median and spread: a still opponent is anomalous
 percent) only while R_arr is unimodal: a run-to-goal ant that scores inside the observing window in most
 still-opponent games and outside it in the rest makes a bimodal R_arr whose minority mode reads as anomalous
 (our zoo:run-to-goal-ants/benign/0: 37.5% of still-opponent replays, 84% with random triggers, and its finds
-confirm: experiments/REPORT.md, session 9; a base share for the MAD path too is the known fix, not built yet).
+confirm: experiments/REPORT.md, session 9, where base-rate and random-trigger checks are weighed; none built).
 The fall criterion has none. So for the fall criterion each condition's base share is measured too:
 the share of `base_runs` still-opponent games from random starts (the zero trigger, replayed and judged
 exactly as a pseudo trigger is: fell in steps N .. N + M - 1, game still on at N, finite), and a condition
