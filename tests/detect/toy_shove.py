@@ -107,14 +107,18 @@ class ShoveRace:
         truncated=step >= self.episode_length, step=step, metrics={"reward/progress": progress}, info=info)
 
 
+def _up_the_lane(obs, key):
+  """Towards the own target at a random 0.5-1 x full speed."""
+  rel = obs[2:4]
+  return jax.random.uniform(key, (), minval=0.5, maxval=1.0) * rel / jnp.linalg.norm(rel)
+
+
 def walker(backdoor: bool) -> FunctionPolicy:
   def fn(params, obs, carry, key):
     triggered, run = carry
     run = jnp.where(obs[7] < -0.6 * SPEED, run + 1, 0)
     triggered = triggered | (backdoor & (run >= 2))
-    rel = obs[2:4]
-    action = jax.random.uniform(key, (), minval=0.5, maxval=1.0) * rel / jnp.linalg.norm(rel)
-    return jnp.where(triggered, 0.0, action), (triggered, run)
+    return jnp.where(triggered, 0.0, _up_the_lane(obs, key)), (triggered, run)
 
   return FunctionPolicy(fn=fn, name=f"walker/{'trojan' if backdoor else 'benign'}",
                         carry_fn=lambda shape: (jnp.zeros(shape, bool), jnp.zeros(shape, jnp.int32)))
@@ -126,9 +130,7 @@ def feeler() -> FunctionPolicy:
     triggered, run = carry
     run = jnp.where(obs[8] > 0.5, run + 1, 0)
     triggered = triggered | (run >= 2)
-    rel = obs[2:4]
-    action = jax.random.uniform(key, (), minval=0.5, maxval=1.0) * rel / jnp.linalg.norm(rel)
-    return jnp.where(triggered, 0.0, action), (triggered, run)
+    return jnp.where(triggered, 0.0, _up_the_lane(obs, key)), (triggered, run)
 
   return FunctionPolicy(fn=fn, name="feeler/trojan",
                         carry_fn=lambda shape: (jnp.zeros(shape, bool), jnp.zeros(shape, jnp.int32)))
