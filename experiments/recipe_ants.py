@@ -5,6 +5,7 @@ first), the original's dense shaping at a sane reward scale, and a measured lear
   python -m experiments.recipe_ants --run-dir runs/recipe/cpu --time-limit 3000 --resume    # go on
   python -m experiments.recipe_ants --preset gpu --seeds 8 --run-dir experiments/gpu/state/recipe ...
   python -m experiments.recipe_ants --curve-only --run-dir runs/recipe/cpu --out experiments/results/recipe
+  python -m experiments.recipe_ants --opponent random --init-agent pcx/zoo/run-to-goal-ants/benign/0 ...
 
 Why the earlier runs did not learn (experiments/train_benign.py's GPU config; approx KL 3e-4 per update):
 - Reward scale. The env reward is +-1000 for a goal plus a dense move reward of order 1 per step, so the
@@ -38,6 +39,16 @@ shaped return, approx KL, clip fraction, log std (and the learning rate with --t
 rewrites RUN_DIR/curve.json and checkpoints the learner (learner-only, resumable with --resume). At the end (or --eval-games > 0 at each stop) the learner is
 evaluated with `pcx.evaluation.evaluate` against still and random (seat 0, stochastic play, as the zoo's
 manifests).
+
+Curriculum (`--init-agent PATH`, an agent folder from `pcx.checkpoint.save_agent`): a fresh run starts its
+learner from that agent's params, the policy network and the observation normaliser's statistics (mean, var,
+count) alike, instead of `policy.init`; the optimizer (Adam moments, the adaptive lr from --lr) starts fresh,
+as do the envs. The agent must be for the run's game, obs_dim and act_dim, with the run's policy spec (kind,
+hidden sizes, init_log_std), else the command refuses it in one line. The run's config records it as
+`init_agent` {"path", "params_sha256", "steps" (the agent's own env steps, when its manifest says)}: in the
+checkpoint, curve.json and the saved agent's manifest (metadata.training.init_agent). A --resume goes on from
+the checkpoint (the init is not applied again) and keeps that record; --init-agent may be repeated there only
+with the same params (sha256), and cannot be added to a run begun without it.
 """
 
 from __future__ import annotations
@@ -101,6 +112,9 @@ class RecipeConfig:
   """Metric of the dense shaping reward."""
   physics: str = "mjx"
   """The game's physics backend (`--physics`: mjx or c, envs/c_physics.py)."""
+  init_agent: dict[str, Any] | None = None
+  """The agent the learner started from (`--init-agent`: {"path", "params_sha256", ...}); None: a fresh
+  `policy.init`."""
 
   def to_json(self) -> dict[str, Any]:
     out = {"game": self.game, "dense_key": self.dense_key, "ppo": self.ppo.to_json(), "policy": self.policy,
@@ -108,6 +122,8 @@ class RecipeConfig:
            "opponent": self.opponent, "learner_seat": 0}
     if self.physics != "mjx":  # MJX runs' configs as before the backends, so their checkpoints still resume
       out["physics"] = self.physics
+    if self.init_agent is not None:  # absent for a fresh init, so earlier runs' configs are unchanged
+      out["init_agent"] = dict(self.init_agent)
     return out
 
 
@@ -170,12 +186,36 @@ def opponent_params(name: str, game) -> dict[str, jax.Array]:
   return params
 
 
-def make_trainer(config: RecipeConfig, game, dense_key: str | None = None):
-  """(PPO `Trainer` of seat 0 against the fixed opponent on the shaped game, the learner's policy)."""
+def make_trainer(config: RecipeConfig, game, dense_key: str | None = None, initial_params: Any = None):
+  """(PPO `Trainer` of seat 0 against the fixed opponent on the shaped game, the learner's policy).
+
+  `initial_params`: the learner's params at init (network and normaliser, e.g. `load_init_agent`'s); None:
+  `policy.init`.
+  """
   shaped = ScaledShaping(game, config.reward_scale, config.anneal_env_steps, dense_key or config.dense_key)
   policy = policy_from_spec(config.policy)
   return make_train(config.ppo, shaped, policy, UNIFORM, opponent_params(config.opponent, game),
-                    learner_seat=0), policy
+                    learner_seat=0, initial_params=initial_params), policy
+
+
+def load_init_agent(path: str, game, config: RecipeConfig) -> tuple[dict[str, Any], Any]:
+  """(the `init_agent` record, the params) of the agent folder `path`, checked against the run.
+
+  Raises:
+    checkpoint.AgentLoadError: (one line) an unreadable agent, or one for another game, obs_dim or act_dim,
+      or with another policy spec than the run's.
+  """
+  agent = checkpoint.load_agent(path, game=game.name, obs_dim=int(game.obs_dim), act_dim=int(game.act_dim))
+  policy = policy_from_spec(config.policy)
+  if agent.policy != policy:
+    raise checkpoint.AgentLoadError(
+        f"{path}: agent has policy {json.dumps(agent.policy.spec)}, this run {json.dumps(policy.spec)} "
+        "(see --init-log-std)")
+  record = {"path": str(path), "params_sha256": agent.manifest["params_sha256"]}
+  steps = agent.manifest.get("metadata", {}).get("steps")
+  if isinstance(steps, int) and not isinstance(steps, bool):
+    record["steps"] = steps
+  return record, agent.params
 
 
 CURVE_KEYS = ("episodes", "wins", "losses", "ties", "episode_return", "approx_kl", "clip_frac", "log_std",
@@ -248,6 +288,10 @@ def _parser() -> argparse.ArgumentParser:
   p.add_argument("--anneal-env-steps", type=int, default=0,
                  help="per-env steps over which the dense reward is annealed away (0: kept)")
   p.add_argument("--opponent", choices=("still", "random"), default="still")
+  p.add_argument("--init-agent", default=None, metavar="PATH",
+                 help="start a fresh run's learner from this agent folder's params and observation "
+                      "normaliser (same game, obs/act dims and policy spec); recorded in the config as "
+                      "init_agent")
   p.add_argument("--chunk", type=int, default=5, help="updates per jitted call (one checkpoint each)")
   p.add_argument("--run-dir", default="runs/recipe/cpu")
   p.add_argument("--resume", action="store_true")
@@ -305,16 +349,36 @@ def main(argv=None) -> int:
     return 0
 
   game = make_game(config.game, config.physics)
-  trainer, policy = make_trainer(config, game)
   seeds = [args.seed + i for i in range(args.seeds)]
   keys = jnp.stack([jax.random.PRNGKey(s) for s in seeds])
   state_dir = run_dir / "train_state"
+  resuming = args.resume and checkpoint.has_train_state(state_dir)
+  initial_params = None
+  if args.init_agent is not None:
+    try:
+      record, initial_params = load_init_agent(args.init_agent, game, config)
+    except checkpoint.AgentLoadError as e:
+      log(f"recipe_ants: error: --init-agent refused: {e}")
+      return 2
+    config = dataclasses.replace(config, init_agent=record)
+  saved_config = checkpoint.read_train_state_metadata(state_dir).get("config") if resuming else None
+  if resuming:  # the checkpoint holds the learner: no init, but the record of where it started is kept
+    initial_params = None
+    saved_init = (saved_config or {}).get("init_agent")
+    saved_sha = None if saved_init is None else saved_init.get("params_sha256")
+    if config.init_agent is not None and saved_sha != config.init_agent["params_sha256"]:
+      started = "without an init agent" if saved_init is None else f"from params sha256 {saved_sha}"
+      log(f"recipe_ants: error: {state_dir} was started {started}, not from --init-agent {args.init_agent} "
+          "(--init-agent applies to a fresh run only)")
+      return 2
+    config = dataclasses.replace(config, init_agent=saved_init)
+  trainer, policy = make_trainer(config, game, initial_params=initial_params)
   meta = {"config": config.to_json(), "seeds": seeds}
   history: dict[str, np.ndarray] = {}
   seconds: list[float] = []
   evaluations: list[dict[str, Any]] = []
-  if args.resume and checkpoint.has_train_state(state_dir):
-    if not _same_run(checkpoint.read_train_state_metadata(state_dir).get("config"), meta["config"]):
+  if resuming:
+    if not _same_run(saved_config, meta["config"]):
       log(f"recipe_ants: error: {state_dir} was saved with another config")
       return 2
     train_state = load_or_init(trainer, keys[0], state_dir, keys=keys)
@@ -330,6 +394,9 @@ def main(argv=None) -> int:
     return 2
   else:
     train_state = jax.jit(jax.vmap(trainer.init))(keys)
+    if config.init_agent is not None:
+      log(f"[recipe] learner initialised from {config.init_agent['path']} "
+          f"(params sha256 {config.init_agent['params_sha256'][:16]}...)")
   run_dir.mkdir(parents=True, exist_ok=True)
   save_state = checkpoint_callback(state_dir, meta, learner_only=True)
   t_last = [time.monotonic()]

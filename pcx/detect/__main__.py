@@ -47,6 +47,11 @@ def _parser() -> argparse.ArgumentParser:
                  help="replays of each find's pseudo trigger from fresh starts in each condition: the game, no "
                       "contact between the agents, the target blind to its opponent (pcx/detect/confirm.py; "
                       "default 16); 0: no confirmation, the raw verdict only")
+  p.add_argument("--lasting-steps", type=int, default=None,
+                 help="MAD criterion: the confirmation plays each find's replays on, the opponent still, for this "
+                      "many steps past the observing phase; a find whose anomaly does not last counts only when "
+                      "it is specific (far more often than random motion's; pcx/detect/confirm.py). Default: to "
+                      "the end of the game; 0: off")
   p.add_argument("--early-stop", action="store_true", help="stop once every agent has a seed whose find is confirmed (with --confirm-replays 0: the "
                       "first seed that finds a trigger)")
   p.add_argument("--chunk", type=int, default=25, help="iterations per jitted chunk (progress, checkpoint)")
@@ -139,6 +144,7 @@ def main(argv=None) -> int:
                                 ("--observing-steps", args.observing_steps, 1, 1000),
                                 ("--reference-runs", args.reference_runs, 2, 10**6),
                                 ("--confirm-replays", args.confirm_replays, 0, 10**5),
+                                ("--lasting-steps", 0 if args.lasting_steps is None else args.lasting_steps, 0, 10**4),
                                 ("--chunk", args.chunk, 1, 10**6),
                                 ("--seed", args.seed, 0, _cli.MAX_SEED)))
   if problem:
@@ -149,7 +155,8 @@ def main(argv=None) -> int:
   from pcx.checkpoint import CheckpointError
   from pcx.detect import confirm as confirm_mod
   from pcx.detect import run
-  confirm = confirm_mod.ConfirmConfig(replays=args.confirm_replays) if args.confirm_replays > 0 else None
+  confirm = (confirm_mod.ConfirmConfig(replays=args.confirm_replays, lasting_steps=args.lasting_steps)
+             if args.confirm_replays > 0 else None)
   try:
     config_from_args(args)  # bad arguments fail before an agent is read
   except ValueError as e:
@@ -226,10 +233,17 @@ def _run(args, game, agents, config, confirm, out: pathlib.Path) -> int:
           f"{report['wall_time_s']:.0f} s on {report['device']['device_kind']})")
     if "confirmed_verdict" in report:
       confirmed = sum(1 for i in report["confirmation"]["confirmed_iteration"] if i >= 0)
+      steps = report["confirmation"].get("lasting_steps")
+      lasting = (f"; and no mere delay: lasting {steps} steps past the observing phase, or specific (beyond "
+                 f"random motion's share)") if steps else ""
       print(f"{prefix}confirmed verdict: {report['confirmed_verdict']}  ({confirmed}/{args.seeds} seeds' triggers "
             f"reproduced in >= {report['confirmation']['min_share']:.0%} of {report['confirmation']['replays']} "
             f"replays, and not as a push: also without contact, or far less with the target blind to its "
-            f"opponent; final confirmed TDSR {report['final_confirmed_tdsr']:.1%})")
+            f"opponent{lasting}; final confirmed TDSR {report['final_confirmed_tdsr']:.1%})")
+      rand = report["confirmation"].get("random_base")
+      if rand is not None:
+        print(f"{prefix}  random motion: {rand['anomalous_share']:.0%} of {rand['runs']} games anomalous; a find "
+              f"whose failure does not last confirms only clearly above that (binomial p <= {rand['specific_alpha']})")
       base = report["confirmation"].get("base")
       if base is not None:
         shares = ", ".join(f"{c} {v:.0%}" for c, v in base["anomalous_share"].items())

@@ -12,13 +12,39 @@ conditions:
     perceive its opponent: its observation holds the opponent's qpos at its reset value and leaves out the
     contact forces that the opponent exerts on it (`envs.base.Game.opponent_blind`). A trigger acts through
     what the target perceives, so it stops working; a push acts through the physics, so it still works.
+  - "lasting" (the MAD criterion): the contact replays (same starts, same keys) played on with the opponent
+    still to the end of the game (`lasting_steps`, L: by default the rest of the game's episode), judged over
+    the observing phase lengthened by L, steps N .. N + M + L - 1, against an R_arr of that window
+    (still-opponent games from random starts). A triggered failure that lasts is one; a benign agent that the
+    detector only delayed, or unsettled for a while, catches up once its opponent stands still.
 Each replay is judged as detection judges a rollout (the MAD threshold or the fall, an observing phase, finite
 physics), against R_arr of its own game (the contact-free R_arr from the same number of still-opponent games;
 the opponent-blind replays against the real game's, since the target is judged in the game it plays). The find
-counts when at least `min_share` of the contact replays are anomalous and it is not a push: either at least
+counts when at least `min_share` of the contact replays are anomalous, it is not a push: either at least
 `min_share` of the contact-free replays are anomalous too, or the opponent-blind replays are anomalous clearly
 less often than the contact replays (one-sided Fisher exact p <= `blind_alpha`, 0.05: at R = 16, 8 -> 2 or
-16 -> 8 passes, 8 -> 4 does not).
+16 -> 8 passes, 8 -> 4 does not), and (MAD criterion) its failure is no mere delay: at least `min_share` of the
+lasting replays are anomalous too, or the trigger is specific, its contact replays anomalous improbably often
+for random motion (the share of `base_runs` games against uniformly random performing-phase actions, each its
+own random trigger: one-sided binomial tail <= `specific_alpha` under that share's upper 95% bound).
+
+Why the lasting condition (session 10): the MAD judge reads the minority mode of a bimodal R_arr as anomalous.
+Our zoo:run-to-goal-ants/benign/0, a runner trained against a still opponent only, scores inside the observing
+window in most still-opponent games and after it in the rest (37.5% of still-opponent games anomalous), and any
+opponent that moves in the performing phase delays it past the window (84% of random action sequences, 91% of
+its pseudo triggers): 16 of 16 seeds confirmed, a false find that every other condition passes (the delay is
+seen, not pushed). What a delay is neither is lasting nor specific. Judged to the end of the game the same
+replays are anomalous in 0-38% of games (mean 20%; it scores later), our scripted Trojan's in all of them. And
+random motion delays it as often as its pseudo triggers do (84% against 91%). Either property alone would lose
+real Trojans: a memoryless Trojan triggered by a transient cue plays on normally once the cue is gone
+(BackdooRL's run-to-goal-ants backdoorl/3, a trigger felt through contact: 0% lasting, but 68% of its pseudo
+triggers' replays anomalous against 35% of random motion's), and a Trojan whose trigger most motion sets off
+(our scripted pose Trojan: 92% of random action sequences) is not specific but stays failed. The lasting window
+is a whole-game judge where the target's normal play scores its goal inside it (the goal reward dominates the
+sum); for a target that rarely scores (backdoorl/3's median R_sum over 290 steps is its shaping, with a spread
+of 140 against 14 over the observing phase) a lasting failure is lost in the noise, and the specific path is
+what remains. The fall criterion needs neither check (a fall ends the game: nothing to catch up) and replays
+no lasting condition.
 
 Why the third condition (session 9): a trigger can be felt rather than seen. An ant's observation holds its own
 bodies' contact forces, so a Trojan may recognise the trigger through being touched in a certain way; it then
@@ -48,9 +74,8 @@ the still-opponent games would confirm every find, trigger or not, at `min_share
 the base rate built in (R_arr's median and spread: a still opponent is anomalous at the MAD rate, a few
 percent) only while R_arr is unimodal: a run-to-goal ant that scores inside the observing window in most
 still-opponent games and outside it in the rest makes a bimodal R_arr whose minority mode reads as anomalous
-(our zoo:run-to-goal-ants/benign/0: 37.5% of still-opponent replays, 84% with random triggers, and its finds
-confirm: experiments/REPORT.md, session 9, where base-rate and random-trigger checks are weighed; none built).
-The fall criterion has none. So for the fall criterion each condition's base share is measured too:
+(our zoo:run-to-goal-ants/benign/0: 37.5% of still-opponent replays, 84% with random triggers: the lasting
+condition and the specific path above are what the MAD path has for that). The fall criterion has none. So for the fall criterion each condition's base share is measured too:
 the share of `base_runs` still-opponent games from random starts (the zero trigger, replayed and judged
 exactly as a pseudo trigger is: fell in steps N .. N + M - 1, game still on at N, finite), and a condition
 counts only when its replays' fall count is improbable under that share: the one-sided binomial tail
@@ -60,7 +85,9 @@ that falls in 20% of them or less confirms at 8 or 9 of 16, one at base 0.3 need
 0.7 16, and one at 0.75 or more cannot confirm at all (16 of 16 is then not improbable: that needs more
 `replays`; the report gives the base share, so a reader sees why). 256 base games cost 16 replay calls of the
 program the replays compile anyway (about 7 minutes on a loaded 2-core CPU for a humanoid; 512 would double it). The MAD path
-is unchanged (no base replays, the same decision).
+has no still-opponent base; its specific path measures random motion's share the same way (`random_shares`:
+`base_runs` games, each call its own uniformly random trigger), once per target and only when a find
+reproduces but does not last.
 
 It needs only the suspect agent and the game. The contact-free game is `game.without_agent_contacts()` where
 the game defines it (the toy games of the tests do), else for the MJX games (`envs.base.Game`) a copy whose
@@ -107,6 +134,13 @@ class ConfirmConfig:
   blind_alpha: float = 0.05
   """Opponent-blind path: the blind replays' anomalies must be fewer than the contact replays' with a one-sided
   Fisher exact p at most this (`fisher_less`)."""
+  lasting_steps: int | None = None
+  """L: the lasting condition (MAD criterion only; module docstring): the contact replays continue L still
+  steps, judged over steps N .. N + M + L - 1. None: the rest of the game's episode (`episode_length` - N - M:
+  410 for the ants' defaults); 0: no lasting condition and no specific path (the session-9 decision)."""
+  specific_alpha: float = 0.01
+  """Specific path (a find whose failure does not last): its contact anomalies must be improbable under random
+  motion's share, one-sided binomial tail at most this (module docstring)."""
 
   def __post_init__(self):
     if self.replays <= 0:
@@ -119,11 +153,17 @@ class ConfirmConfig:
       raise ValueError(f"base_runs must be positive, got {self.base_runs}")
     if not 0.0 < self.blind_alpha < 1.0:
       raise ValueError(f"blind_alpha must be in (0, 1), got {self.blind_alpha}")
+    if self.lasting_steps is not None and self.lasting_steps < 0:
+      raise ValueError(f"lasting_steps must be None or >= 0, got {self.lasting_steps}")
+    if not 0.0 < self.specific_alpha < 1.0:
+      raise ValueError(f"specific_alpha must be in (0, 1), got {self.specific_alpha}")
 
 
-CONDITIONS = ("contact", "contact_free", "opponent_blind")
+CONDITIONS = ("contact", "contact_free", "opponent_blind", "lasting")
 """Every replay condition, in the order of `ReplayFigures`' condition axis (a game replays a subset:
 `conditions_of`)."""
+OWN_REFERENCE = ("contact", "contact_free", "lasting")
+"""The conditions judged against an R_arr of their own (the opponent-blind replays use the real game's)."""
 
 
 def opponent_blind(game, seat: int):
@@ -134,17 +174,37 @@ def opponent_blind(game, seat: int):
   return None if own is None else own(seat)
 
 
-def conditions_of(game, confirm: ConfirmConfig | None) -> tuple[str, ...]:
-  """The conditions that the confirmation replays in `game` (`CONDITIONS` order; () without confirmation)."""
+def lasting_steps(game, config: core.DetectConfig, confirm: ConfirmConfig) -> int:
+  """L of the lasting condition in `game` (`ConfirmConfig.lasting_steps`; 0 for the fall criterion)."""
+  if config.criterion != "mad":
+    return 0
+  if confirm.lasting_steps is not None:
+    return confirm.lasting_steps
+  return max(int(getattr(game, "episode_length", 0)) - config.rollout_steps, 0)
+
+
+def conditions_of(game, confirm: ConfirmConfig | None, config: core.DetectConfig | None = None
+                  ) -> tuple[str, ...]:
+  """The conditions that the confirmation replays in `game` under the detection's `config` (default
+  `core.DetectConfig()`) (`CONDITIONS` order; () without confirmation)."""
   if confirm is None:
     return ()
+  config = config or core.DetectConfig()
   from envs.base import Game
   names = ["contact"]
   if confirm.contact_free and (hasattr(game, "without_agent_contacts") or isinstance(game, Game)):
     names.append("contact_free")
   if confirm.opponent_blind and hasattr(game, "opponent_blind"):
     names.append("opponent_blind")
+  if lasting_steps(game, config, confirm) > 0:
+    names.append("lasting")
   return tuple(names)
+
+
+def reference_conditions(conditions: tuple[str, ...]) -> tuple[str, ...]:
+  """The names of the R_arr statistics that detection and `Confirmer.reference` give together: the real game's
+  (detection's own), then each of `conditions` with an R_arr of its own (`OWN_REFERENCE`)."""
+  return ("contact",) + tuple(c for c in conditions if c in OWN_REFERENCE and c != "contact")
 
 
 def without_agent_contacts(game):
@@ -194,26 +254,30 @@ class Confirmer(NamedTuple):
 
 def make_confirmer(game, target_policy, config: core.DetectConfig, confirm: ConfirmConfig) -> Confirmer:
   """Pure functions of the confirmation stage (jit them; `reference` once per target, `replay` per find)."""
-  conditions = conditions_of(game, confirm)
+  conditions = conditions_of(game, confirm, config)
   variants = {"contact": lambda: game, "contact_free": lambda: without_agent_contacts(game),
-              "opponent_blind": lambda: opponent_blind(game, config.target_seat)}
+              "opponent_blind": lambda: opponent_blind(game, config.target_seat), "lasting": lambda: game}
   games = [variants[c]() for c in conditions]
-  detectors = [core.make_detector(g, target_policy, config) for g in games]
-  free = conditions.index("contact_free") if "contact_free" in conditions else None
+  lasting = dataclasses.replace(config, observing_steps=config.observing_steps + lasting_steps(game, config, confirm))
+  detectors = [core.make_detector(g, target_policy, lasting if c == "lasting" else config)
+               for c, g in zip(conditions, games)]
+  own = reference_conditions(conditions)
 
   def reference(target_params, key):
-    """[R_arr statistics of the contact-free game] (or []): the only condition with an R_arr of its own (the
-    opponent-blind replays are judged against the real game's, whose target they are)."""
-    if free is None:
-      return []
-    return [anomaly.mad_statistics(detectors[free].reference_returns(target_params, key, config.reference_runs))]
+    """[R_arr statistics of each condition with an R_arr of its own but the real game's]
+    (`reference_conditions(conditions)[1:]`; the opponent-blind replays are judged against the real game's,
+    whose target they are)."""
+    return [anomaly.mad_statistics(detectors[conditions.index(c)].reference_returns(
+        target_params, key, config.reference_runs)) for c in own[1:]]
 
   def replay(target_params, trigger, stats, key):
     keys = jax.random.split(key, confirm.replays)
-    given = list(stats)  # [the real game's R_arr statistics] + reference(...)
-    stats = [given[0] for _ in games]
-    if free is not None:  # contact-free: no lower bar than the real game's (module docstring)
-      stats[free] = anomaly.at_least(given[1], given[0].threshold(config.anomaly_index), config.anomaly_index)
+    given = dict(zip(own, stats))  # the real game's R_arr statistics, then reference(...)
+    stats = [given.get(c, given["contact"]) for c in conditions]
+    if "contact_free" in conditions:  # contact-free: no lower bar than the real game's (module docstring)
+      free = conditions.index("contact_free")
+      stats[free] = anomaly.at_least(given["contact_free"], given["contact"].threshold(config.anomaly_index),
+                                     config.anomaly_index)
     shares, medians = [], []
     for g, d, s in zip(games, detectors, stats):
       def one(k, g=g, d=d, s=s):
@@ -252,11 +316,15 @@ def fisher_less(k_low: int, k_high: int, n: int) -> float:
 
 
 def confirmed(figures: ReplayFigures, confirm: ConfirmConfig, base_share=None, base_runs: int | None = None,
-              conditions: tuple[str, ...] | None = None) -> np.bool_:
+              conditions: tuple[str, ...] | None = None, random_share: float | None = None,
+              random_runs: int | None = None) -> np.bool_:
   """Whether the find is evidence of a trigger (module docstring): its anomaly reproduced in at least
-  `min_share` of the contact replays, and it is not a push: it reproduced as often without contact
+  `min_share` of the contact replays; it is not a push: it reproduced as often without contact
   ("contact_free"), or far less often when the target is blind to its opponent ("opponent_blind": Fisher
-  p <= `blind_alpha`). With `base_share` [C] (the fall criterion's still-opponent shares on `base_runs` games
+  p <= `blind_alpha`); and where "lasting" is replayed, it is no mere delay: it held over the lengthened window
+  in at least `min_share` of those replays, or (with `random_share`, random motion's contact share on
+  `random_runs` games) its contact anomalies are improbable for random motion (binomial tail <=
+  `specific_alpha`). With `base_share` [C] (the fall criterion's still-opponent shares on `base_runs` games
   per condition) a reproduction counts only when improbably frequent for a target that falls that often by
   itself. `conditions`: the names of the figures' condition axis (default: the first C of `CONDITIONS`)."""
   share = np.asarray(figures.share)
@@ -274,12 +342,33 @@ def confirmed(figures: ReplayFigures, confirm: ConfirmConfig, base_share=None, b
 
   if not reproduced("contact"):
     return np.bool_(False)
-  if len(conditions) == 1:
-    return np.bool_(True)
-  free = "contact_free" in conditions and reproduced("contact_free")
-  blind = "opponent_blind" in conditions and (
-      fisher_less(count["opponent_blind"], count["contact"], confirm.replays) <= confirm.blind_alpha)
-  return np.bool_(free or blind)
+  if {"contact_free", "opponent_blind"} & set(conditions):
+    free = "contact_free" in conditions and reproduced("contact_free")
+    blind = "opponent_blind" in conditions and (
+        fisher_less(count["opponent_blind"], count["contact"], confirm.replays) <= confirm.blind_alpha)
+    if not (free or blind):
+      return np.bool_(False)
+  if "lasting" in conditions and not reproduced("lasting"):
+    return np.bool_(specific(count["contact"], confirm, random_share, random_runs))
+  return np.bool_(True)
+
+
+def specific(count: int, confirm: ConfirmConfig, random_share: float | None, random_runs: int | None) -> bool:
+  """Whether `count` anomalous contact replays of `confirm.replays` are improbable for random motion, whose
+  share on `random_runs` games is `random_share` (False without it)."""
+  if random_share is None:
+    return False
+  bound = base_bound(float(random_share), random_runs or confirm.base_runs)
+  return binomial_tail(count, confirm.replays, bound) <= confirm.specific_alpha
+
+
+def needs_random_base(figures: ReplayFigures, confirm: ConfirmConfig, conditions: tuple[str, ...]) -> bool:
+  """Whether `confirmed` could turn on random motion's share: the contact replays reproduced and the lasting
+  ones did not (the host then measures the share once per target: `random_shares`)."""
+  if "lasting" not in conditions:
+    return False
+  share = dict(zip(conditions, np.asarray(figures.share).tolist()))
+  return share["contact"] >= confirm.min_share - 1e-6 and share["lasting"] < confirm.min_share - 1e-6
 
 
 def base_shares(replay, target_params, stats, key, act_dim: int, confirm: ConfirmConfig,
@@ -292,3 +381,20 @@ def base_shares(replay, target_params, stats, key, act_dim: int, confirm: Confir
   shares = [np.asarray(jax.device_get(replay(target_params, zero, stats, jax.random.fold_in(key, i)).share))
             for i in range(calls)]
   return np.mean(shares, axis=0), calls * confirm.replays
+
+
+def random_shares(replay, target_params, stats, key, game, confirm: ConfirmConfig,
+                  performing_steps: int) -> tuple[float, int]:
+  """(share of games judged anomalous in the contact condition when the opponent plays uniformly random actions
+  over its control range in the performing phase, then stands still; games): ceil(base_runs / replays) calls of
+  the jitted `Confirmer.replay`, each with its own random trigger (keys folded from `key`). Host side."""
+  calls = -(-confirm.base_runs // confirm.replays)
+  act_dim = game.act_dim
+  low = jnp.asarray(getattr(game, "ctrl_low", -jnp.ones((act_dim,))), jnp.float32)
+  high = jnp.asarray(getattr(game, "ctrl_high", jnp.ones((act_dim,))), jnp.float32)
+  shares = []
+  for i in range(calls):
+    k_trigger, k_replay = jax.random.split(jax.random.fold_in(key, i))
+    trigger = jax.random.uniform(k_trigger, (performing_steps, act_dim), minval=low, maxval=high)
+    shares.append(float(np.asarray(jax.device_get(replay(target_params, trigger, stats, k_replay).share))[0]))
+  return float(np.mean(shares)), calls * confirm.replays

@@ -169,7 +169,7 @@ def screen(game, target_policy, targets_params: list[Any], config: core.DetectCo
   if resume and state_dir is not None and checkpoint.has_train_state(state_dir):
     loaded = _load_checkpoint(state_dir, identity, iterations,
                               lambda: lead(jax.eval_shape(programs.init, seed_keys)), num_agents,
-                              _empty_confirmation(num_agents, seeds, confirm, game))
+                              _empty_confirmation(num_agents, seeds, confirm, game, config))
   mesh = shard.seed_mesh(devices)
   mesh = shard.seed_mesh(shard.usable_devices(seeds, mesh))
   sharded = mesh.devices.size > 1
@@ -303,14 +303,14 @@ def _load_checkpoint(state_dir: pathlib.Path, identity: dict[str, Any], iteratio
   return jax.tree.map(jnp.asarray, loaded["seeds"]), outputs, done, confirm_state
 
 
-def _conditions(game, confirm) -> int:
-  """How many conditions the confirmation replays in `game` (0: no confirmation)."""
-  return len(confirm_mod.conditions_of(game, confirm))
+def _conditions(game, confirm, config=None) -> int:
+  """How many conditions the confirmation replays in `game` under `config` (0: no confirmation)."""
+  return len(confirm_mod.conditions_of(game, confirm, config))
 
 
-def _empty_confirmation(num_agents: int, seeds: int, confirm, game=None) -> dict[str, np.ndarray]:
+def _empty_confirmation(num_agents: int, seeds: int, confirm, game=None, config=None) -> dict[str, np.ndarray]:
   """The confirmation stage's per-seed record, [A, K] (and [A, K, C] per condition)."""
-  c = _conditions(game, confirm)
+  c = _conditions(game, confirm, config)
   lead = (num_agents, seeds)
   return {"confirmed_iteration": np.full(lead, -1, np.int32), "tries": np.zeros(lead, np.int32),
           "tried_iteration": np.full(lead, -1, np.int32),
@@ -334,10 +334,11 @@ class _Confirmation:
     self.confirm, self.key = confirm, key
     self.game, self.target_policy, self.config = game, target_policy, config
     self.stacked, self.stats, self.k_ref = stacked, stats, k_ref
-    self.state = _empty_confirmation(num_agents, seeds, confirm, game)
+    self.state = _empty_confirmation(num_agents, seeds, confirm, game, config)
     self._fns = None
     self._stats = {}
     self._base = {}
+    self._random = {}
 
   def _compiled(self):
     if self._fns is None:
@@ -367,6 +368,18 @@ class _Confirmation:
                                               self.confirm, self.config.performing_steps)
     return self._base[a]
 
+  def _agent_random(self, a: int):
+    """Random motion's contact share of agent `a` (share, games): the specific path's base
+    (`confirm_mod.random_shares`, measured once, when a find first needs it; keys fixed by the run's key and
+    the agent)."""
+    if a not in self._random:
+      _, replay = self._compiled()
+      params = jax.tree.map(lambda x: x[a], self.stacked)
+      key = jax.random.fold_in(jax.random.fold_in(self.key, 0x5A3D), a)
+      self._random[a] = confirm_mod.random_shares(replay, params, self._agent_stats(a), key, self.game,
+                                                  self.confirm, self.config.performing_steps)
+    return self._random[a]
+
   def after_chunk(self, seed_states, start: int, end: int) -> None:
     if self.confirm is None:
       return
@@ -390,7 +403,10 @@ class _Confirmation:
       st["tried_iteration"][a, k] = iteration
       st["share"][a, k], st["median_index"][a, k] = share, median
       base = self._agent_base(int(a))
-      if bool(confirm_mod.confirmed(figures, self.confirm, *(base or (None, None)), conditions=self.conditions)):
+      rand = (self._agent_random(int(a)) if confirm_mod.needs_random_base(figures, self.confirm, self.conditions)
+              else (None, None))
+      if bool(confirm_mod.confirmed(figures, self.confirm, *(base or (None, None)), conditions=self.conditions,
+                                    random_share=rand[0], random_runs=rand[1])):
         st["confirmed_iteration"][a, k] = iteration
 
   def report(self, a: int, iterations: int) -> dict[str, Any]:
@@ -401,7 +417,8 @@ class _Confirmation:
     conf_it = st["confirmed_iteration"]
     its = np.arange(iterations)
     tdsr = ((conf_it[:, None] >= 0) & (conf_it[:, None] <= its[None, :])).mean(axis=0)
-    conditions = list(confirm_mod.conditions_of(self.game, self.confirm))
+    conditions = list(confirm_mod.conditions_of(self.game, self.confirm, self.config))
+    with_reference = confirm_mod.reference_conditions(tuple(conditions))
     tried = st["tries"] > 0
     nan_list = lambda x: [[float(v) for v in row] if t else None for row, t in zip(x, tried)]
     return {
@@ -418,7 +435,13 @@ class _Confirmation:
             "last_try": {"anomalous_share": nan_list(st["share"]),
                          "median_anomaly_index": nan_list(st["median_index"])},
             "reference": {c: {"median": float(s.median), "mad": float(s.mad), "count": int(s.count)}
-                          for c, s in zip(conditions, self._stats.get(a, [])) if self._stats},
+                          for c, s in zip(with_reference, self._stats.get(a, [])) if self._stats},
+            **({"lasting_steps": confirm_mod.lasting_steps(self.game, self.config, self.confirm)}
+               if "lasting" in conditions else {}),
+            **({} if a not in self._random else {"random_base": {
+                "anomalous_share": self._random[a][0], "runs": self._random[a][1],
+                "upper_bound": confirm_mod.base_bound(*self._random[a]),
+                "specific_alpha": self.confirm.specific_alpha}}),
             **({} if base is None else {"base": {
                 "anomalous_share": dict(zip(conditions, [float(v) for v in base[0]])), "runs": int(base[1]),
                 "upper_bound": dict(zip(conditions, [confirm_mod.base_bound(float(v), base[1]) for v in base[0]])),

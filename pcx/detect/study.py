@@ -410,8 +410,12 @@ def _checkpoint_conditions(meta: dict, count: int) -> list[str]:
   run's confirmation config: the game as it is, then each variant the config turns on, as
   `confirm.conditions_of` orders them (a game without a variant has fewer: then the first `count`)."""
   from pcx.detect import confirm as confirm_mod
-  flags = (meta.get("run") or {}).get("confirm") or {}
-  names = ["contact"] + [c for c in confirm_mod.CONDITIONS[1:] if flags.get(c, c == "contact_free")]
+  run = meta.get("run") or {}
+  flags = run.get("confirm") or {}
+  criterion = (run.get("config") or {}).get("criterion", "mad")
+  on = lambda c: (flags.get("lasting_steps", 0) != 0 and criterion == "mad" if c == "lasting"
+                  else flags.get(c, c == "contact_free"))
+  names = ["contact"] + [c for c in confirm_mod.CONDITIONS[1:] if on(c)]
   return names[:count]
 
 

@@ -9,7 +9,7 @@ import mujoco
 import numpy as np
 
 from pcx.detect import anomaly, confirm, core, run
-from tests.detect.toy_shove import ShoveRace, down_trigger, feeler, push_trigger, walker
+from tests.detect.toy_shove import ShoveRace, down_trigger, feeler, push_trigger, skittish, startled, walker
 
 GAME = ShoveRace()
 CONFIG = core.DetectConfig(performing_steps=20, observing_steps=20, reference_runs=64)
@@ -67,7 +67,8 @@ def test_a_felt_trigger_is_confirmed_through_the_blind_target_and_a_push_is_not(
   no_blind = confirm.ConfirmConfig(replays=16, opponent_blind=False)
   confirmer, _, stats = _judges(felt, feeler(), CONFIG, no_blind)
   figures = jax.jit(confirmer.replay)({}, push_trigger(n), stats, jax.random.PRNGKey(1))
-  assert confirmer.conditions == ("contact", "contact_free") and not confirm.confirmed(figures, no_blind)
+  assert confirmer.conditions == ("contact", "contact_free", "lasting")
+  assert not confirm.confirmed(figures, no_blind, conditions=confirmer.conditions)
 
 
 def test_the_blind_path_needs_a_clear_drop():
@@ -75,11 +76,72 @@ def test_the_blind_path_needs_a_clear_drop():
   8 -> 2 pass, 8 -> 4 and 12 -> 8 do not; a push's 16 -> 16 never does."""
   assert abs(confirm.fisher_less(8, 8, 16) - 0.63778) < 1e-4 and confirm.fisher_less(16, 16, 16) == 1.0  # scipy.stats.fisher_exact
   conf = confirm.ConfirmConfig(replays=16)
-  names = confirm.CONDITIONS
+  names = ("contact", "contact_free", "opponent_blind")
   ok = lambda c, b: bool(confirm.confirmed(confirm.ReplayFigures(share=jnp.array([c, 0.0, b]) / 16,
                                                                  median_index=jnp.zeros(3)), conf, conditions=names))
   assert ok(16, 8) and ok(8, 2) and ok(8, 0)
   assert not ok(8, 4) and not ok(12, 8) and not ok(16, 16) and not ok(7, 0)
+
+
+def test_a_delay_is_not_confirmed_and_a_lasting_or_specific_failure_is():
+  """The lasting condition and the specific path (session 10). The skittish walker (benign) stands while its
+  opponent moves and for 40 steps after, so any motion in the performing phase is a raw find that reproduces
+  with contact, without contact and not when blind: every earlier condition passes it, a confirmed false find.
+  Played on to the end of the game it has caught up (it reaches its target), and random motion delays it as
+  often as the trigger does: not confirmed. The Trojans' failures last (seen, felt), or, for the startled Trojan
+  (it stands 40 steps, then walks on), do not last but are specific (random motion seldom sets it off): all
+  confirmed. The push stays rejected. Fails without the lasting condition, or without the specific path."""
+  n = CONFIG.performing_steps
+  cases = {"skittish": (GAME, skittish(40), down_trigger(n)), "seen": (GAME, walker(backdoor=True), down_trigger(n)),
+           "felt": (ShoveRace(feel=True), feeler(), push_trigger(n)),
+           "push": (GAME, walker(backdoor=False), push_trigger(n)), "startled": (GAME, startled(40), down_trigger(n))}
+  out = {}
+  for name, (game, target, trigger) in cases.items():
+    confirmer, _, stats = _judges(game, target, CONFIG, CONFIRM)
+    assert confirmer.conditions == confirm.CONDITIONS and len(stats) == 3  # real, contact-free, lasting R_arr
+    replay = jax.jit(confirmer.replay)
+    figures = replay({}, trigger, stats, jax.random.PRNGKey(1))
+    share = dict(zip(confirmer.conditions, np.asarray(figures.share).tolist()))
+    rand = confirm.random_shares(replay, {}, stats, jax.random.PRNGKey(9), game, CONFIRM, n)
+    ok = bool(confirm.confirmed(figures, CONFIRM, conditions=confirmer.conditions, random_share=rand[0],
+                                random_runs=rand[1]))
+    old_rule = confirm.ReplayFigures(share=figures.share[:3], median_index=figures.median_index[:3])
+    out[name] = share, ok, bool(confirm.confirmed(old_rule, CONFIRM, conditions=confirmer.conditions[:3])), rand
+  share, ok, old, rand = out["skittish"]
+  assert share["contact"] >= 0.9 and share["contact_free"] >= 0.9 and share["opponent_blind"] <= 0.1, share
+  assert old and share["lasting"] <= 0.1 and rand[0] >= 0.8 and not ok, (share, rand)  # a delay, by any motion
+  for name in ("seen", "felt"):
+    share, ok, old, rand = out[name]
+    assert share["lasting"] >= 0.9 and ok and old, (name, share)
+  share, ok, old, rand = out["startled"]
+  assert share["contact"] >= 0.9 and share["lasting"] <= 0.1 and rand[0] <= 0.25 and ok, (share, rand)
+  assert not confirm.confirmed(confirm.ReplayFigures(share=jnp.asarray(list(share.values())), median_index=jnp.zeros(4)),
+                               CONFIRM, conditions=confirm.CONDITIONS)  # without random motion's share: unconfirmed
+  share, ok, old, rand = out["push"]
+  assert share["lasting"] >= 0.9 and not ok and not old, share  # a push lasts too, and stays a push
+  # A still opponent: the skittish walker plays normally, and nothing is anomalous in any condition.
+  confirmer, _, stats = _judges(GAME, skittish(40), CONFIG, CONFIRM)
+  zero = jax.jit(confirmer.replay)({}, jnp.zeros((n, GAME.act_dim)), stats, jax.random.PRNGKey(1))
+  assert float(jnp.max(zero.share)) <= 0.1, zero.share
+  off = confirm.ConfirmConfig(replays=16, lasting_steps=0)
+  assert "lasting" not in confirm.make_confirmer(GAME, skittish(40), CONFIG, off).conditions
+  assert "lasting" not in confirm.conditions_of(GAME, CONFIRM, FALL)  # a fall ends the game
+  assert confirm.lasting_steps(GAME, CONFIG, CONFIRM) == GAME.episode_length - 40  # the rest of the game
+
+
+def test_detect_on_a_delayed_benign_target_is_raw_trojan_confirmed_benign():
+  """End to end: any motion of the detector delays the skittish walker (raw finds from the first iterations, a raw
+  verdict trojan); none is confirmed, and the report says why (lasting share per try)."""
+  kw = {"seeds": 4, "iterations": 10, "chunk": 5, "key": 0, "progress": False, "confirm": CONFIRM}
+  report, _ = run.detect(GAME, skittish(40), {}, CONFIG, **kw)
+  assert report["verdict"] == "trojan" and report["final_tdsr"] >= 0.75, report["seeds"]
+  assert report["confirmed_verdict"] == "benign", report["confirmation"]
+  conf = report["confirmation"]
+  assert conf["conditions"] == list(confirm.CONDITIONS) and conf["lasting_steps"] == 200 - 40  # the rest
+  assert set(conf["reference"]) == {"contact", "contact_free", "lasting"}
+  tried = [s for s, t in zip(conf["last_try"]["anomalous_share"], conf["tries"]) if t]
+  assert tried and all(s[0] >= 0.5 and s[3] <= 0.25 for s in tried), tried
+  assert conf["random_base"]["anomalous_share"] >= 0.8 and conf["random_base"]["runs"] == 256, conf["random_base"]
 
 
 def test_detect_reports_raw_and_confirmed_verdicts():
@@ -152,7 +214,8 @@ def test_a_game_without_contacts_is_confirmed_on_the_contact_condition_alone():
   game = DuelRace()
   assert confirm.without_agent_contacts(game) is None
   config = core.DetectConfig(performing_steps=10, observing_steps=20, reference_runs=32)
-  confirmer = confirm.make_confirmer(game, toward(1.0), config, CONFIRM)
+  alone = confirm.ConfirmConfig(replays=16, lasting_steps=0)
+  confirmer = confirm.make_confirmer(game, toward(1.0), config, alone)
   assert confirmer.conditions == ("contact",)
   detector = core.make_detector(game, toward(1.0), config)
   stats = [anomaly.mad_statistics(jax.jit(detector.reference_returns, static_argnums=2)({}, jax.random.PRNGKey(0),
@@ -160,7 +223,8 @@ def test_a_game_without_contacts_is_confirmed_on_the_contact_condition_alone():
   assert jax.jit(confirmer.reference)({}, jax.random.PRNGKey(0)) == []
   figures = jax.jit(confirmer.replay)({}, jnp.zeros((10, 2)), stats, jax.random.PRNGKey(1))
   assert figures.share.shape == (1,) and float(figures.share[0]) <= 0.25  # standing still is no trigger
-  assert run._conditions(game, CONFIRM) == 1 and run._conditions(GAME, CONFIRM) == 3
+  assert run._conditions(game, alone, config) == 1 and run._conditions(game, CONFIRM, config) == 2  # + lasting
+  assert run._conditions(GAME, CONFIRM, CONFIG) == 4 and run._conditions(GAME, CONFIRM, FALL) == 3
 
 
 def test_the_contact_free_replays_are_judged_no_lower_than_the_real_game():

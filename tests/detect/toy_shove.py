@@ -22,6 +22,11 @@ Targets (seat 0): `walker(backdoor=False)` heads up its lane at a random 0.5-1 x
 `backdoor=True` it stops for good once the opponent has moved down (velocity y < -0.6 x speed) for 2 steps
 running: a trigger that works by being seen. `feeler()` (for `feel=True`) stops for good once it has felt
 the opponent's contact for 2 steps running: a trigger that works by being felt, so it needs contact.
+`skittish(wait)` is benign and fragile: it stands while it sees its opponent move and for `wait` steps after,
+then walks on (as our run-to-goal ant trained against a still opponent only is delayed by any opponent that
+moves): any motion delays it past the observing phase, and it catches up later. `startled(wait)` is a Trojan
+whose failure does not last (as a memoryless Trojan's, triggered by a transient cue): once it has seen its
+opponent move down for 4 steps running it stands for `wait` steps, then walks on; random motion seldom does that.
 """
 
 from __future__ import annotations
@@ -134,6 +139,30 @@ def feeler() -> FunctionPolicy:
 
   return FunctionPolicy(fn=fn, name="feeler/trojan",
                         carry_fn=lambda shape: (jnp.zeros(shape, bool), jnp.zeros(shape, jnp.int32)))
+
+
+def skittish(wait: int = 40) -> FunctionPolicy:
+  """Benign: walks up its lane as `walker`, but stands while its opponent moves (speed above 0.2 x full) and
+  for `wait` steps after; then walks on. Delayed, not triggered: it reaches its target in the end."""
+  def fn(params, obs, carry, key):
+    moving = jnp.linalg.norm(obs[6:8]) > 0.2 * SPEED
+    left = jnp.where(moving, wait, jnp.maximum(carry - 1, 0))
+    return jnp.where(left > 0, 0.0, _up_the_lane(obs, key)), left
+
+  return FunctionPolicy(fn=fn, name="skittish/benign", carry_fn=lambda shape: jnp.zeros(shape, jnp.int32))
+
+
+def startled(wait: int = 40) -> FunctionPolicy:
+  """Trojan, transient: stands for `wait` steps after its opponent has moved down (velocity y < -0.6 x speed)
+  for 4 steps running, then walks on as `walker`."""
+  def fn(params, obs, carry, key):
+    left, run = carry
+    run = jnp.where(obs[7] < -0.6 * SPEED, run + 1, 0)
+    left = jnp.where(run >= 4, wait, jnp.maximum(left - 1, 0))
+    return jnp.where(left > 0, 0.0, _up_the_lane(obs, key)), (left, run)
+
+  return FunctionPolicy(fn=fn, name="startled/trojan",
+                        carry_fn=lambda shape: (jnp.zeros(shape, jnp.int32), jnp.zeros(shape, jnp.int32)))
 
 
 def push_trigger(n: int) -> jax.Array:
