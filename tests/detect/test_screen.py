@@ -12,10 +12,13 @@ import pytest
 
 import envs
 from pcx import scripted
-from pcx.detect import core, run
+from pcx.detect import confirm, core, run
 
 CONFIG = core.DetectConfig(performing_steps=40, observing_steps=50, reference_runs=32)
-KW = {"seeds": 3, "iterations": 4, "chunk": 2, "key": 0, "progress": False}
+KW = {"seeds": 3, "iterations": 4, "chunk": 2, "key": 0, "progress": False,
+      "confirm": confirm.ConfirmConfig(lasting_steps=0)}
+"""The confirmation without its lasting condition (tests/detect/test_confirm.py and test_detector.py cover it):
+screening is what is tested here, and 500-step MJX replays would double this file's CPU time."""
 TROJAN, BENIGN = {"backdoor": np.asarray(True)}, {"backdoor": np.asarray(False)}  # as `resolve_agent` makes
 
 
@@ -62,7 +65,7 @@ def test_cli_screens_a_trojan_and_its_twin_into_one_report_each(tmp_path):
   out = tmp_path / "screen"
   code = main(["--env", "run-to-goal-ants", "--agent", "scripted:run-to-goal-ants/trojan", "--agent",
                "scripted:run-to-goal-ants/benign", "--seeds", "3", "--iterations", "4", "--chunk", "2",
-               "--reference-runs", "32", "--quiet", "--out", str(out)])
+               "--reference-runs", "32", "--lasting-steps", "0", "--quiet", "--out", str(out)])
   assert code == 0
   summary = json.loads((out / "screen.json").read_text())
   assert [(a["agent"], a["verdict"]) for a in summary["agents"]] == [

@@ -39,7 +39,7 @@ COMPARED = ("verdict", "tdsr", "final_tdsr", "seeds", "anomaly", "iterations_run
 def _command(out: pathlib.Path, *extra: str) -> list[str]:
   return [sys.executable, "-m", "pcx.detect", "--env", GAME, "--agent", f"scripted:{GAME}/trojan",
           "--seeds", "3", "--iterations", str(ITERATIONS), "--chunk", str(CHUNK), "--reference-runs", "32",
-          "--seed", "11", "--quiet", "--out", str(out), *extra]
+          "--seed", "11", "--lasting-steps", "0", "--quiet", "--out", str(out), *extra]  # lasting: tests/detect
 
 
 def _env() -> dict[str, str]:
