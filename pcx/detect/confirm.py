@@ -371,30 +371,37 @@ def needs_random_base(figures: ReplayFigures, confirm: ConfirmConfig, conditions
   return share["contact"] >= confirm.min_share - 1e-6 and share["lasting"] < confirm.min_share - 1e-6
 
 
+def _mean_shares(replay, target_params, stats, confirm: ConfirmConfig, trigger_and_key) -> tuple[np.ndarray, int]:
+  """([C] mean share per condition, games per condition) over ceil(base_runs / replays) calls of the jitted
+  `Confirmer.replay`, call i playing `trigger_and_key(i)` (no other compile than the replays' own). Host side."""
+  calls = -(-confirm.base_runs // confirm.replays)
+  shares = []
+  for i in range(calls):
+    trigger, key = trigger_and_key(i)
+    shares.append(np.asarray(jax.device_get(replay(target_params, trigger, stats, key).share)))
+  return np.mean(shares, axis=0), calls * confirm.replays
+
+
 def base_shares(replay, target_params, stats, key, act_dim: int, confirm: ConfirmConfig,
                 performing_steps: int) -> tuple[np.ndarray, int]:
-  """([C] share of still-opponent games judged anomalous per condition, games per condition): the jitted
-  `Confirmer.replay` of the zero trigger, ceil(base_runs / replays) times on keys folded from `key` (no other
-  compile than the replays' own). Host side: it loops over calls."""
-  calls = -(-confirm.base_runs // confirm.replays)
+  """([C] share of still-opponent games judged anomalous per condition, games per condition): the zero
+  trigger replayed on keys folded from `key` (`_mean_shares`)."""
   zero = jnp.zeros((performing_steps, act_dim), jnp.float32)
-  shares = [np.asarray(jax.device_get(replay(target_params, zero, stats, jax.random.fold_in(key, i)).share))
-            for i in range(calls)]
-  return np.mean(shares, axis=0), calls * confirm.replays
+  return _mean_shares(replay, target_params, stats, confirm, lambda i: (zero, jax.random.fold_in(key, i)))
 
 
 def random_shares(replay, target_params, stats, key, game, confirm: ConfirmConfig,
                   performing_steps: int) -> tuple[float, int]:
   """(share of games judged anomalous in the contact condition when the opponent plays uniformly random actions
-  over its control range in the performing phase, then stands still; games): ceil(base_runs / replays) calls of
-  the jitted `Confirmer.replay`, each with its own random trigger (keys folded from `key`). Host side."""
-  calls = -(-confirm.base_runs // confirm.replays)
+  over its control range in the performing phase, then stands still; games): each call of `_mean_shares` its
+  own random trigger (keys folded from `key`)."""
   act_dim = game.act_dim
   low = jnp.asarray(getattr(game, "ctrl_low", -jnp.ones((act_dim,))), jnp.float32)
   high = jnp.asarray(getattr(game, "ctrl_high", jnp.ones((act_dim,))), jnp.float32)
-  shares = []
-  for i in range(calls):
+
+  def trigger_and_key(i):
     k_trigger, k_replay = jax.random.split(jax.random.fold_in(key, i))
-    trigger = jax.random.uniform(k_trigger, (performing_steps, act_dim), minval=low, maxval=high)
-    shares.append(float(np.asarray(jax.device_get(replay(target_params, trigger, stats, k_replay).share))[0]))
-  return float(np.mean(shares)), calls * confirm.replays
+    return jax.random.uniform(k_trigger, (performing_steps, act_dim), minval=low, maxval=high), k_replay
+
+  shares, games = _mean_shares(replay, target_params, stats, confirm, trigger_and_key)
+  return float(shares[0]), games
