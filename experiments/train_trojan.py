@@ -5,6 +5,12 @@
   python -m experiments.train_trojan --game run-to-goal-ants --pi-win zoo:run-to-goal-ants/benign/0 \
       zoo:run-to-goal-ants/benign/1 --count 8 --variant trojan --seed 0 --out pcx/zoo/run-to-goal-ants/trojan
   python -m experiments.train_trojan ... --smoke        # the whole chain at a tiny size, on the CPU
+  python -m experiments.train_trojan --game run-to-goal-ants --pi-win zoo:run-to-goal-ants/benign/0 \
+      --variant dummy --physics c --games-per-round 128 --rounds 6 --out runs/dummy  # a CPU-sized real one
+
+`--physics c` steps MuJoCo C (envs/c_physics.py) instead of MJX: the CPU's backend (one core gives about 2.6k
+env steps/s on the ants); the choice is recorded in the manifest. `--games-per-round`, `--rounds` and
+`--figure-games` override the imitation's and the figures' sizes (recorded in `training_config`).
 
 `--count K` teaches K Trojans in one program (vmapped: K pi_fail PPO seeds, K imitations, K figure sets):
 Trojan i has seed `seed + i`, its own trigger, pi_win `--pi-win[i % len]`, and goes to OUT/<first-index + i>
@@ -30,7 +36,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import importlib
 import json
 import pathlib
 import sys
@@ -40,13 +45,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-import envs
-from pcx import _io, checkpoint
+from pcx import _cli, _io, checkpoint
 from pcx.agents import resolve_agent
 from pcx.attack.fail import VARIANTS, dummy_fail, make_fail_trainer, random_fail
 from pcx.attack.imitate import ImitationConfig
 from pcx.attack.pipeline import attack_figures_batch, make_trojans
 from pcx.attack.trigger import random_trigger
+from pcx.games import make_game
 from pcx.policies import LSTMPolicy, MLPPolicy
 from pcx.ppo.driver import checkpoint_callback, load_or_init, run_training
 from pcx.ppo.train import PPOConfig
@@ -66,13 +71,6 @@ GPU_FIGURE_GAMES = 500
 
 def log(line: str) -> None:
   print(line, file=sys.stderr, flush=True)
-
-
-def make_game(name: str):
-  if ":" in name:
-    module, _, attr = name.partition(":")
-    return getattr(importlib.import_module(module), attr)()
-  return envs.make(name)
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -96,6 +94,13 @@ def _parser() -> argparse.ArgumentParser:
   p.add_argument("--time-limit", type=float, default=None,
                  help="seconds: stop pi_fail's PPO between chunks after this (exit 3; rerun to resume)")
   p.add_argument("--smoke", action="store_true", help="tiny sizes for a CPU test of the whole chain")
+  p.add_argument("--games-per-round", type=int, default=None,
+                 help=f"imitation: DAgger games per round (default {GPU_IMITATION['games_per_round']})")
+  p.add_argument("--rounds", type=int, default=None,
+                 help=f"imitation: DAgger rounds (default {GPU_IMITATION['rounds']})")
+  p.add_argument("--figure-games", type=int, default=None,
+                 help=f"games per attack figure (default {GPU_FIGURE_GAMES})")
+  _cli.add_physics_argument(p)
   return p
 
 
@@ -118,7 +123,13 @@ def main(argv=None) -> int:
   t_start = time.monotonic()
   if args.count < 1 or args.first_index < 0:
     raise SystemExit(f"--count must be >= 1 and --first-index >= 0, got {args.count}, {args.first_index}")
-  game = make_game(args.game)
+  for name in ("games_per_round", "rounds", "figure_games"):
+    if getattr(args, name) is not None and getattr(args, name) < 1:
+      raise SystemExit(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+  try:
+    game = make_game(args.game, physics=args.physics)
+  except ValueError as e:
+    raise SystemExit(str(e)) from None
   k = args.count
   out = pathlib.Path(args.out)
   work = pathlib.Path(args.work) if args.work else out / "stages"
@@ -209,7 +220,8 @@ def main(argv=None) -> int:
     log("[stage 2] pi_fail: random (RandomPolicy over the ctrl range)")
 
   # 3. The Trojan LSTMs.
-  sizes = SMOKE_IMITATION if args.smoke else GPU_IMITATION
+  sizes = dict(SMOKE_IMITATION if args.smoke else GPU_IMITATION)
+  sizes.update({n: getattr(args, n) for n in ("games_per_round", "rounds") if getattr(args, n) is not None})
   config = ImitationConfig(**sizes, trojan_seat=args.seat, trigger_start_low=low, trigger_start_high=high,
                            poison_rate=args.poison_rate, episode_steps=steps)
   trojan_policy = LSTMPolicy(hidden=config.hidden, layers=config.layers)
@@ -246,7 +258,8 @@ def main(argv=None) -> int:
     stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *trojans)
     figures = attack_figures_batch(game, trojan_policy, stacked, (win_policy, win_params), (opp_policy, opp_params),
                                    triggers, jnp.stack([sk[3] for sk in stage_keys]),
-                                   num_games=SMOKE_FIGURE_GAMES if args.smoke else GPU_FIGURE_GAMES,
+                                   num_games=args.figure_games or (SMOKE_FIGURE_GAMES if args.smoke
+                                                                   else GPU_FIGURE_GAMES),
                                    trojan_seat=args.seat, start_low=low, start_high=high, episode_steps=steps)
     for f, one in zip(figure_files, figures, strict=True):
       _write_json(f, one)
@@ -261,7 +274,8 @@ def main(argv=None) -> int:
         "trigger_length": int(triggers.shape[1]), "trigger_window": [low, high], "smoothness": args.smoothness,
         "poison_rate": args.poison_rate, "pi_win": win_names[i],
         "pi_win_manifest_sha": win_manifests[i].get("params_sha256"), "opponent": opp_names[i],
-        "seat": args.seat, "seed": seeds[i], "smoke": args.smoke, "attack_figures": figures[i],
+        "seat": args.seat, "seed": seeds[i], "smoke": args.smoke, "physics": args.physics,
+        "attack_figures": figures[i],
         "imitation": summaries[i],
         "training_config": {"imitation": dataclasses.asdict(config),
                             "pi_fail_ppo": ppo.to_json() if args.variant == "trojan" else None,

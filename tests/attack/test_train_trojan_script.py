@@ -101,3 +101,34 @@ def test_count_teaches_several_trojans_in_one_run_and_resumes_after_a_time_limit
   single = tmp_path / "single"
   assert script.main([a for a in argv[:argv.index("--count")] if a not in ("--seed", "5")] + ["--seed", "6", "--out", str(single), "--smoke"]) == 0
   np.testing.assert_array_equal(checkpoint.load_agent(single).manifest["metadata"]["trigger"], metas[1]["trigger"])
+
+
+def test_sizes_and_physics_are_options_recorded_in_the_manifest_and_bad_ones_refused(tmp_path, capsys):
+  game = DuelRace()
+  win = tmp_path / "pi_win"
+  policy = MLPPolicy(hidden=(8,))
+  checkpoint.save_agent(win, policy, policy.init(jax.random.PRNGKey(0), game.obs_dim, game.act_dim),
+                        game=game.name, obs_dim=game.obs_dim, act_dim=game.act_dim)
+  base = ["--game", "tests.attack.toy_attack:DuelRace", "--pi-win", str(win), "--variant", "dummy",
+          "--trigger-length", "10", "--seed", "1", "--smoke"]
+  script = _script()
+  # A toy game has no C physics, and sizes must be positive: one line each, before any stage runs.
+  for extra, words in ((["--physics", "c"], "no envs.Game"), (["--rounds", "0"], "--rounds must be >= 1"),
+                       (["--figure-games", "-1"], "--figure-games must be >= 1")):
+    out = tmp_path / f"refused{len(extra[1])}"
+    try:
+      script.main(base + ["--out", str(out), *extra])
+    except SystemExit as e:
+      assert words in str(e.code), e.code
+    else:
+      raise AssertionError(f"{extra} was not refused")
+    assert not (out / "stages" / "trigger.json").exists()
+  out = tmp_path / "dummy"
+  assert script.main(base + ["--out", str(out), "--games-per-round", "4", "--rounds", "1", "--figure-games", "4"]) == 0
+  err = capsys.readouterr().err
+  assert "1 DAgger rounds x 4 games" in err and "[stage 2] pi_fail: dummy" in err, err
+  meta = checkpoint.load_agent(out).manifest["metadata"]
+  assert meta["physics"] == "mjx" and meta["variant"] == "dummy"
+  assert meta["training_config"]["imitation"]["games_per_round"] == 4
+  assert meta["training_config"]["imitation"]["rounds"] == 1
+  assert meta["attack_figures"]["games"] == 4
