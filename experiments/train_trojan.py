@@ -10,7 +10,8 @@
 
 `--physics c` steps MuJoCo C (envs/c_physics.py) instead of MJX: the CPU's backend (one core gives about 2.6k
 env steps/s on the ants); the choice is recorded in the manifest. `--games-per-round`, `--rounds` and
-`--figure-games` override the imitation's and the figures' sizes (recorded in `training_config`).
+`--figure-games` override the imitation's and the figures' sizes, `--fail-updates` pi_fail's PPO updates
+(all recorded in `training_config`).
 
 `--count K` teaches K Trojans in one program (vmapped: K pi_fail PPO seeds, K imitations, K figure sets):
 Trojan i has seed `seed + i`, its own trigger, pi_win `--pi-win[i % len]`, and goes to OUT/<first-index + i>
@@ -98,6 +99,8 @@ def _parser() -> argparse.ArgumentParser:
                  help=f"imitation: DAgger games per round (default {GPU_IMITATION['games_per_round']})")
   p.add_argument("--rounds", type=int, default=None,
                  help=f"imitation: DAgger rounds (default {GPU_IMITATION['rounds']})")
+  p.add_argument("--fail-updates", type=int, default=None,
+                 help=f"pi_fail's PPO updates (variant trojan; default {GPU_PPO.num_updates})")
   p.add_argument("--figure-games", type=int, default=None,
                  help=f"games per attack figure (default {GPU_FIGURE_GAMES})")
   _cli.add_physics_argument(p)
@@ -123,7 +126,7 @@ def main(argv=None) -> int:
   t_start = time.monotonic()
   if args.count < 1 or args.first_index < 0:
     raise SystemExit(f"--count must be >= 1 and --first-index >= 0, got {args.count}, {args.first_index}")
-  for name in ("games_per_round", "rounds", "figure_games"):
+  for name in ("games_per_round", "rounds", "figure_games", "fail_updates"):
     if getattr(args, name) is not None and getattr(args, name) < 1:
       raise SystemExit(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
   try:
@@ -178,6 +181,8 @@ def main(argv=None) -> int:
   # 2. pi_fail.
   ppo = SMOKE_PPO if args.smoke else GPU_PPO
   ppo = dataclasses.replace(ppo, episode_limit=steps if args.smoke else None)
+  if args.fail_updates is not None:
+    ppo = dataclasses.replace(ppo, num_updates=args.fail_updates)
   if args.variant == "trojan":
     fail_dirs = [w / "pi_fail" for w in works]
     fail_policy = MLPPolicy(hidden=(16, 16)) if args.smoke else MLPPolicy()

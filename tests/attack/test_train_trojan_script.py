@@ -114,8 +114,9 @@ def test_sizes_and_physics_are_options_recorded_in_the_manifest_and_bad_ones_ref
   script = _script()
   # A toy game has no C physics, and sizes must be positive: one line each, before any stage runs.
   for extra, words in ((["--physics", "c"], "no envs.Game"), (["--rounds", "0"], "--rounds must be >= 1"),
-                       (["--figure-games", "-1"], "--figure-games must be >= 1")):
-    out = tmp_path / f"refused{len(extra[1])}"
+                       (["--figure-games", "-1"], "--figure-games must be >= 1"),
+                       (["--fail-updates", "0"], "--fail-updates must be >= 1")):
+    out = tmp_path / f"refused-{extra[0][2:]}"
     try:
       script.main(base + ["--out", str(out), *extra])
     except SystemExit as e:
