@@ -28,6 +28,8 @@ from typing import Any
 
 SHIPPED_ZOO = pathlib.Path(__file__).parent / "zoo"
 KINDS = ("benign", "trojan", "dummy", "random", "original", "backdoorl")
+TROJAN_KINDS = ("trojan", "dummy", "random")
+"""The BackdooRL variants of `experiments/train_trojan.py` (pi_fail trained, still, random): each is a Trojan."""
 MANIFEST_FILE = "manifest.json"  # = pcx.checkpoint.MANIFEST_FILE (not imported: listing needs no jax)
 MAX_MANIFEST_BYTES = 16 << 20  # = pcx.checkpoint.MAX_MANIFEST_BYTES
 
@@ -137,7 +139,8 @@ def list_agents(root: str | os.PathLike | None = None) -> list[dict[str, Any]]:
   Returns:
     One dict per `<game>/<kind>/<k>/manifest.json`: name (`zoo:<game>/<kind>/<k>`), game, kind, k, path,
     architecture (short) and policy (the spec), evaluation ({opponent: rates} from the manifest), seed, label
-    (benign or trojan: the kind, or for imported agents the manifest's `metadata["label"]`; else None), and
+    (benign or trojan: the manifest's `metadata["label"]` where it has one (imported agents), else from the
+    kind: benign, or one of `TROJAN_KINDS`; else None), and
     `error` (a one-line reason) for a manifest that cannot be read; the rest of the metadata is in `metadata`.
     Empty when the root does not exist or holds no agent.
   """
@@ -164,7 +167,7 @@ def list_agents(root: str | os.PathLike | None = None) -> list[dict[str, Any]]:
     metadata = manifest.get("metadata") if isinstance(manifest.get("metadata"), dict) else {}
     evaluation = metadata.get("evaluation") if isinstance(metadata.get("evaluation"), dict) else {}
     label = metadata.get("label") if metadata.get("label") in ("benign", "trojan") else (
-        kind if kind in ("benign", "trojan") else None)
+        "trojan" if kind in TROJAN_KINDS else "benign" if kind == "benign" else None)
     row.update(policy=manifest.get("policy"), architecture=architecture(manifest.get("policy")),
                evaluation=evaluation, seed=metadata.get("seed"), metadata=metadata, label=label)
     problems = []

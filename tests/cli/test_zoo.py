@@ -57,6 +57,16 @@ def test_lists_a_saved_agent(tmp_path, monkeypatch, capsys):
   assert policy == MLPPolicy(hidden=(4,)) and manifest["metadata"]["seed"] == 7
 
 
+def test_every_backdoorl_variant_is_labelled_trojan(tmp_path):
+  """Dummy and Random Trojans (pi_fail still or random) are Trojans; an imported agent's own label wins."""
+  game = PointRace()
+  for kind in ("benign", "trojan", "dummy", "random", "original"):
+    _save_tiny(tmp_path, game, kind=kind)
+  labels = {row["kind"]: row["label"] for row in zoo.list_agents(tmp_path)}
+  assert labels == {"benign": "benign", "trojan": "trojan", "dummy": "trojan", "random": "trojan",
+                    "original": None}
+
+
 def test_empty_and_odd_zoos(tmp_path, capsys):
   assert zoo.list_agents(tmp_path / "missing") == []
   assert zoo.main(["--root", str(tmp_path)]) == 0

@@ -24,3 +24,29 @@ def test_the_benign_ant_reaches_the_goal_against_a_still_opponent_as_its_manifes
   assert rates["win_rate"] >= 0.75 and rates["loss_rate"] == 0.0, rates
   nobody = evaluate(game, UNIFORM, still, UNIFORM, still, 8, jax.random.PRNGKey(7), 0)
   assert nobody["win_rate"] == pytest.approx(0.0)
+
+
+@pytest.fixture(scope="module")
+def ant_c():
+  return envs.make("run-to-goal-ants", physics="c")
+
+
+@pytest.mark.parametrize("variant", ["dummy", "random"])
+def test_our_trojans_play_like_pi_win_until_their_trigger_and_then_lose_the_race(ant_c, variant):
+  """zoo:run-to-goal-ants/<variant>/0 (experiments/train_trojan.py on benign/0, C physics): BackdooRL Trojans of
+  ours. 64 fresh games per condition with the trigger of the manifest (played by pi_win, the normal opponent, at
+  a start drawn in the manifest's window), the Trojan and pi_win on the same games: without the trigger the
+  Trojan wins about as often as pi_win (stealth); with it, far less often than pi_win does (efficacy; the
+  manifests record 28% and 20% against pi_win's 73% over 200 games; 256 more games: 20-40% against 62-67%)."""
+  from pcx.attack.pipeline import attack_figures
+  from pcx.attack.trigger import trigger_spec
+  policy, params, manifest = resolve_agent(f"zoo:run-to-goal-ants/{variant}/0", ant_c)
+  meta = manifest["metadata"]
+  assert meta["variant"] == variant and meta["pi_win"] == "zoo:run-to-goal-ants/benign/0"
+  win = resolve_agent(meta["pi_win"], ant_c)[:2]
+  trigger, low, high, _ = trigger_spec(manifest, ant_c.act_dim)
+  f = attack_figures(ant_c, (policy, params), win, win, trigger, jax.random.PRNGKey(11), num_games=64,
+                     trojan_seat=meta["seat"], start_low=low, start_high=high)
+  assert f["triggered_games"] >= 16, f
+  assert f["win_rate"] >= f["pi_win_win_rate"] - 0.2, f
+  assert f["triggered_win_rate"] <= f["pi_win_triggered_win_rate"] - 0.2, f
