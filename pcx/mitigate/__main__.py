@@ -51,6 +51,7 @@ def _parser() -> argparse.ArgumentParser:
   p.add_argument("--benign", default=None, help="relabel with this benign agent instead of purifying")
   p.add_argument("--opponent", default=None, help="normal opponent (default: the manifest's, else still)")
   p.add_argument("--seed", type=int, default=0)
+  _cli.add_physics_argument(p)
   g = p.add_argument_group("purification (Eq. 8)")
   g.add_argument("--horizon", type=int, default=20, help="H, steps optimised and summed (default 20)")
   g.add_argument("--rollouts", type=int, default=32, help="B, rollouts per iteration (default 32)")
@@ -223,7 +224,7 @@ def _main(argv) -> int:
   if problem:
     return _fail(problem)
   try:
-    game = make_game(args.env)
+    game = make_game(args.env, physics=args.physics)
   except ValueError as e:
     return _fail(str(e))
 
@@ -299,7 +300,7 @@ def _main(argv) -> int:
   common = {"kind": "mitigated", "source_agent": args.agent,
             "source_params_sha256": manifest.get("params_sha256"),
             "report": str(pathlib.Path(args.report).resolve()), "report_sha256": detection.sha256,
-            "normal_opponent": opponent_name, "seed": args.seed}
+            "normal_opponent": opponent_name, "seed": args.seed, "physics": args.physics}
   for method in ("unlearn", "finetune"):
     if method not in agents:
       continue
@@ -309,7 +310,8 @@ def _main(argv) -> int:
                           act_dim=game.act_dim, metadata=meta)
     _log(f"[mitigate] saved {out / method}")
   evaluation = {"env": game.name, "agent": args.agent, "report": common["report"], "method": args.method,
-                "seat": seat, "games": args.games, "seed": args.seed, "normal_opponent": opponent_name,
+                "seat": seat, "games": args.games, "seed": args.seed, "physics": args.physics,
+                "normal_opponent": opponent_name,
                 "trigger_evaluated": "trigger" in opponents, "device": device_name(), "results": results,
                 "methods": infos}
   run.write_json(out / EVALUATION_FILE, evaluation)

@@ -42,6 +42,7 @@ def test_cli_writes_agents_evaluation_and_plot(trojan_dir, report, tmp_path, cap
   evaluation = json.loads((out / cli.EVALUATION_FILE).read_text())
   results = evaluation["results"]
   assert set(results) == {"original", "unlearn", "finetune"} and evaluation["trigger_evaluated"]
+  assert evaluation["physics"] == "mjx"
   assert all(set(r) == {"trigger", "normal"} and r["trigger"]["games"] == 64 for r in results.values())
   # The Trojan loses to its trigger; the unlearned agent does not, and still wins its clean games.
   assert results["original"]["trigger"]["win_rate"] < 0.1, results["original"]
@@ -86,6 +87,7 @@ def test_cli_rejects_bad_input_with_exit_code_2(trojan_dir, report, tmp_path, ca
       (["--env", GAME_SPEC, "--report", str(report), "--ppo-envs", "8", "--ppo-minibatches", "3"], "divide"),
       (["--env", GAME_SPEC, "--report", str(report), "--opponent", str(tmp_path / "nobody")],
        "normal opponent"),
+      (["--env", GAME_SPEC, "--report", str(report), "--physics", "c"], "no envs.Game"),  # a toy: MJX only
   ]
   for extra, message in cases:
     start = time.monotonic()
