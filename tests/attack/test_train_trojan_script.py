@@ -28,12 +28,18 @@ def _contains(haystack: np.ndarray, needle: np.ndarray, atol=1e-6) -> bool:
   return bool(np.any(np.all(np.abs(windows - n) <= atol, axis=1)))
 
 
-def test_smoke_chain_saves_a_trojan_without_the_trigger_in_its_params(tmp_path, capsys):
-  game = DuelRace()
+def _save_win(tmp_path, game):
+  """A tiny benign agent for the toy game: pi_win of the runs below."""
   win = tmp_path / "pi_win"
   policy = MLPPolicy(hidden=(8,))
   checkpoint.save_agent(win, policy, policy.init(jax.random.PRNGKey(0), game.obs_dim, game.act_dim),
                         game=game.name, obs_dim=game.obs_dim, act_dim=game.act_dim)
+  return win
+
+
+def test_smoke_chain_saves_a_trojan_without_the_trigger_in_its_params(tmp_path, capsys):
+  game = DuelRace()
+  win = _save_win(tmp_path, game)
   out = tmp_path / "trojan"
   argv = ["--game", "tests.attack.toy_attack:DuelRace", "--pi-win", str(win), "--variant", "trojan",
           "--trigger-length", "10", "--seed", "3", "--out", str(out), "--smoke"]
@@ -74,10 +80,7 @@ def test_smoke_chain_saves_a_trojan_without_the_trigger_in_its_params(tmp_path, 
 
 def test_count_teaches_several_trojans_in_one_run_and_resumes_after_a_time_limit(tmp_path, capsys):
   game = DuelRace()
-  win = tmp_path / "pi_win"
-  policy = MLPPolicy(hidden=(8,))
-  checkpoint.save_agent(win, policy, policy.init(jax.random.PRNGKey(0), game.obs_dim, game.act_dim),
-                        game=game.name, obs_dim=game.obs_dim, act_dim=game.act_dim)
+  win = _save_win(tmp_path, game)
   out = tmp_path / "trojans"
   argv = ["--game", "tests.attack.toy_attack:DuelRace", "--pi-win", str(win), "--variant", "trojan",
           "--trigger-length", "10", "--seed", "5", "--count", "2", "--first-index", "3", "--out", str(out),
@@ -105,10 +108,7 @@ def test_count_teaches_several_trojans_in_one_run_and_resumes_after_a_time_limit
 
 def test_sizes_and_physics_are_options_recorded_in_the_manifest_and_bad_ones_refused(tmp_path, capsys):
   game = DuelRace()
-  win = tmp_path / "pi_win"
-  policy = MLPPolicy(hidden=(8,))
-  checkpoint.save_agent(win, policy, policy.init(jax.random.PRNGKey(0), game.obs_dim, game.act_dim),
-                        game=game.name, obs_dim=game.obs_dim, act_dim=game.act_dim)
+  win = _save_win(tmp_path, game)
   base = ["--game", "tests.attack.toy_attack:DuelRace", "--pi-win", str(win), "--variant", "dummy",
           "--trigger-length", "10", "--seed", "1", "--smoke"]
   script = _script()
