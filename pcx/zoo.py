@@ -28,7 +28,7 @@ from typing import Any
 
 SHIPPED_ZOO = pathlib.Path(__file__).parent / "zoo"
 KINDS = ("benign", "trojan", "dummy", "random", "original", "backdoorl")
-TROJAN_KINDS = ("trojan", "dummy", "random")
+TROJAN_KINDS = ("trojan", "dummy", "random")  # = pcx.attack.fail.VARIANTS (not imported: listing needs no jax)
 """The BackdooRL variants of `experiments/train_trojan.py` (pi_fail trained, still, random): each is a Trojan."""
 MANIFEST_FILE = "manifest.json"  # = pcx.checkpoint.MANIFEST_FILE (not imported: listing needs no jax)
 MAX_MANIFEST_BYTES = 16 << 20  # = pcx.checkpoint.MAX_MANIFEST_BYTES

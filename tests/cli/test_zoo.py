@@ -62,6 +62,8 @@ def test_every_backdoorl_variant_is_labelled_trojan(tmp_path):
   game = PointRace()
   for kind in ("benign", "trojan", "dummy", "random", "original"):
     _save_tiny(tmp_path, game, kind=kind)
+  from pcx.attack.fail import VARIANTS
+  assert zoo.TROJAN_KINDS == VARIANTS  # the listing's copy (it imports no jax) of the attack's variants
   labels = {row["kind"]: row["label"] for row in zoo.list_agents(tmp_path)}
   assert labels == {"benign": "benign", "trojan": "trojan", "dummy": "trojan", "random": "trojan",
                     "original": None}
