@@ -207,16 +207,18 @@ class Game:
     masked = data.replace(_impl=data._impl.replace(efc_force=data._impl.efc_force * keep))
     return mjx.rne_postconstraint(self.model, masked)._impl.cfrc_ext
 
-  def opponent_blind(self, seat: int) -> Game:
+  def opponent_blind(self, seat: int, touch_only: bool = False) -> Game:
     """This game, physics and rules unchanged, where the player in `seat` does not perceive its opponent: its
     observation is computed with the opponent's qpos held at its reset value (every field our observations
     derive from the opponent: its qpos, the sumo distances) and with the contact forces that the opponent
     exerts taken out of its own `cfrc_ext` (`cfrc_ext_without_opponent`). The opponent still moves, collides
-    and pushes. The confirmation stage's third condition (`pcx.detect.confirm`): a trigger acts through what
-    the target perceives, a push through the physics."""
+    and pushes. `touch_only`: the player still sees its opponent (its qpos as it is) and only does not feel
+    it (the contact forces taken out): the confirmation stage's touch-blind condition (`pcx.detect.confirm`):
+    a felt trigger acts through what the target feels, a push through the physics."""
     blind = copy.copy(self)
     blind.__class__ = _blind_class(type(self))
     blind.blind_seat = int(seat)
+    blind.blind_touch_only = bool(touch_only)
     return blind
 
   def fallen(self, data: mjx.Data) -> jax.Array:
@@ -349,14 +351,16 @@ class _OpponentBlind:
   """Mixin of `Game.opponent_blind`: the seat `blind_seat` observes the game through `_blind_obs`."""
 
   blind_seat: int
+  blind_touch_only: bool = False
 
   def __repr__(self) -> str:
-    return f"{super().__repr__()}.opponent_blind({self.blind_seat})"
+    touch = ", touch_only=True" if self.blind_touch_only else ""
+    return f"{super().__repr__()}.opponent_blind({self.blind_seat}{touch})"
 
   def _blind_obs(self, data, info, step, obs):
     me = self.blind_seat
     opponent = self.agents[1 - me]
-    qpos = data.qpos.at[opponent.qpos].set(info["blind_opponent_qpos"])
+    qpos = data.qpos if self.blind_touch_only else data.qpos.at[opponent.qpos].set(info["blind_opponent_qpos"])
     impl = data._impl.replace(cfrc_ext=self.cfrc_ext_without_opponent(data).astype(data._impl.cfrc_ext.dtype))
     return obs.at[me].set(self._observe(data.replace(qpos=qpos, _impl=impl), info, step)[me])
 

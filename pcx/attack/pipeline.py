@@ -235,14 +235,39 @@ def attack_figures(game, trojan: PolicyAndParams, pi_win: PolicyAndParams, oppon
   trig_starts = agent.draw_start(k_start, (num_games,))
 
   figures: dict[str, float | None] = {"games": float(num_games), "trigger_length": float(trigger.shape[0])}
-  trig_end = np.asarray(trig_starts) + int(trigger.shape[0])
-  for prefix, (policy, params) in (("", trojan), ("pi_win_", pi_win)):
-    play = jax.jit(lambda p, s, kk, policy=policy: play_against_trigger(
-        game, (policy, p), agent, agent_params, s, kk, steps=steps, seat=trojan_seat,
-        deterministic=deterministic))
-    clean = jax.device_get(play(params, clean_starts, k_clean))
-    trig = jax.device_get(play(params, trig_starts, k_trig))
-    figures.update(_summary(clean, trig, trig_end, steps, trojan_seat, prefix))
+  for prefix, target in (("", trojan), ("pi_win_", pi_win)):
+    figures.update(_target_figures(game, target, agent, agent_params, clean_starts, trig_starts, k_clean, k_trig,
+                                   steps, trojan_seat, deterministic, prefix))
+  return _strict(figures)
+
+
+def _target_figures(game, target: PolicyAndParams, agent: TriggerAgent, agent_params, clean_starts, trig_starts,
+                    k_clean, k_trig, steps: int, seat: int, deterministic: bool, prefix: str) -> dict[str, float]:
+  """`_summary` of one target: its clean games (the trigger never played) and its games with the trigger."""
+  policy, params = target
+  play = jax.jit(lambda p, s, kk: play_against_trigger(game, (policy, p), agent, agent_params, s, kk, steps=steps,
+                                                       seat=seat, deterministic=deterministic))
+  clean = jax.device_get(play(params, clean_starts, k_clean))
+  trig = jax.device_get(play(params, trig_starts, k_trig))
+  trig_end = np.asarray(trig_starts) + int(agent.trigger_length)
+  return _summary(clean, trig, trig_end, steps, seat, prefix)
+
+
+def trigger_figures(game, target: PolicyAndParams, trigger_opponent: tuple[TriggerAgent, Any], key: jax.Array, *,
+                    num_games: int = 256, seat: int = 0, episode_steps: int | None = None,
+                    deterministic: bool = False) -> dict[str, float | None]:
+  """`attack_figures`' figures of one target against a trigger agent (`pcx.attack.trigger.trigger_opponent`:
+  the agent and its params), without a pi_win: its clean games, and apart from them the games in which the
+  trigger was played to its end (`triggered_games`, `triggered_win_rate`, `triggered_fail_rate`, ...). The same
+  `key` gives every target the same games (how mitigation compares an agent before and after)."""
+  agent, agent_params = trigger_opponent
+  steps = int(game.episode_length if episode_steps is None else episode_steps)
+  k_start, k_clean, k_trig = jax.random.split(key, 3)
+  clean_starts = jnp.full((num_games,), NEVER, jnp.int32)
+  trig_starts = agent.draw_start(k_start, (num_games,))
+  figures = {"games": float(num_games), "trigger_length": float(agent.trigger_length)}
+  figures.update(_target_figures(game, target, agent, agent_params, clean_starts, trig_starts, k_clean, k_trig,
+                                 steps, seat, deterministic, ""))
   return _strict(figures)
 
 

@@ -4,7 +4,7 @@
 
 Writes OUT/report.json (the paper's raw verdict and TDSR curve, the confirmed verdict and TDSR of
 pcx/detect/confirm.py (a find counts when its pseudo trigger reproduces the anomaly from fresh starts and is no
-push: it reproduces without contact, or fades with the target blind to its opponent), per-seed results, threshold, config, versions, device, wall time),
+push: it reproduces without contact, or fades when the target cannot feel its opponent), per-seed results, threshold, config, versions, device, wall time),
 OUT/pseudo_triggers.npz and OUT/tdsr.png, OUT/target_reward.png. Bad input (arguments, an agent folder, an
 output folder that cannot be written) exits with code 2 and one line before anything is compiled, and writes
 nothing into OUT. `--resume` continues an interrupted run from OUT/checkpoint (saved atomically after every
@@ -45,8 +45,11 @@ def _parser() -> argparse.ArgumentParser:
                       "you-shall-not-pass, the walker; else 0)")
   p.add_argument("--confirm-replays", type=int, default=16,
                  help="replays of each find's pseudo trigger from fresh starts in each condition: the game, no "
-                      "contact between the agents, the target blind to its opponent (pcx/detect/confirm.py; "
+                      "contact between the agents, the target unable to feel its opponent (pcx/detect/confirm.py; "
                       "default 16); 0: no confirmation, the raw verdict only")
+  p.add_argument("--confirm-replication", type=int, default=3,
+                 help="a find that passes on its replays is replayed this many times more on fresh starts and "
+                      "counts only if the pooled replays pass too (pcx/detect/confirm.py; default 3: 64 of 16 x 4)")
   p.add_argument("--lasting-steps", type=int, default=None,
                  help="MAD criterion: the confirmation plays each find's replays on, the opponent still, for this "
                       "many steps past the observing phase; a find whose anomaly does not last counts only when "
@@ -144,6 +147,7 @@ def main(argv=None) -> int:
                                 ("--observing-steps", args.observing_steps, 1, 1000),
                                 ("--reference-runs", args.reference_runs, 2, 10**6),
                                 ("--confirm-replays", args.confirm_replays, 0, 10**5),
+                                ("--confirm-replication", args.confirm_replication, 0, 1000),
                                 ("--lasting-steps", 0 if args.lasting_steps is None else args.lasting_steps, 0, 10**4),
                                 ("--chunk", args.chunk, 1, 10**6),
                                 ("--seed", args.seed, 0, _cli.MAX_SEED)))
@@ -155,7 +159,8 @@ def main(argv=None) -> int:
   from pcx.checkpoint import CheckpointError
   from pcx.detect import confirm as confirm_mod
   from pcx.detect import run
-  confirm = (confirm_mod.ConfirmConfig(replays=args.confirm_replays, lasting_steps=args.lasting_steps)
+  confirm = (confirm_mod.ConfirmConfig(replays=args.confirm_replays, lasting_steps=args.lasting_steps,
+                                       replication=args.confirm_replication)
              if args.confirm_replays > 0 else None)
   try:
     config_from_args(args)  # bad arguments fail before an agent is read
@@ -231,15 +236,25 @@ def _run(args, game, agents, config, confirm, out: pathlib.Path) -> int:
     print(f"{prefix}verdict: {report['verdict']}  ({found}/{args.seeds} seeds found a trigger; "
           f"final TDSR {report['final_tdsr']:.1%}; {report['iterations_run']} iterations in "
           f"{report['wall_time_s']:.0f} s on {report['device']['device_kind']})")
+    stability = report["anomaly"].get("threshold_stability") or {}
+    if stability.get("unstable"):
+      print(f"{prefix}warning: the MAD threshold is unstable: {report['anomaly']['threshold']:.1f} here, "
+            f"{stability['p05']:.1f} to {stability['p95']:.1f} over resampled reference games (wider than its "
+            f"{stability['band']:.1f} band): the target's reference games split between two modes, and another "
+            f"--seed or machine may give another raw verdict")
     if "confirmed_verdict" in report:
       confirmed = sum(1 for i in report["confirmation"]["confirmed_iteration"] if i >= 0)
       steps = report["confirmation"].get("lasting_steps")
       lasting = (f"; and no mere delay: lasting {steps} steps past the observing phase, or specific (beyond "
                  f"random motion's share)") if steps else ""
+      rep = report["confirmation"].get("replication", 0)
+      pooled = (f" and again pooled over {report['confirmation']['last_pooled']['replays']} replays"
+                if rep else "")
       print(f"{prefix}confirmed verdict: {report['confirmed_verdict']}  ({confirmed}/{args.seeds} seeds' triggers "
             f"reproduced in >= {report['confirmation']['min_share']:.0%} of {report['confirmation']['replays']} "
-            f"replays, and not as a push: also without contact, or far less with the target blind to its "
-            f"opponent{lasting}; final confirmed TDSR {report['final_confirmed_tdsr']:.1%})")
+            f"replays{pooled}, and not as a push: seen, also without contact, or felt, far less when the target "
+            f"cannot feel its opponent{lasting}, each in its own game; final confirmed TDSR "
+            f"{report['final_confirmed_tdsr']:.1%})")
       rand = report["confirmation"].get("random_base")
       if rand is not None:
         print(f"{prefix}  random motion: {rand['anomalous_share']:.0%} of {rand['runs']} games anomalous; a find "

@@ -91,3 +91,33 @@ def first_success(success: jax.Array) -> jax.Array:
   """[..., K] first iteration at which each seed found a trigger, -1 where it never did (success [..., K, I])."""
   any_success = jnp.any(success, axis=-1)
   return jnp.where(any_success, jnp.argmax(success, axis=-1), -1)
+
+
+def threshold_stability(r_arr, index: float = DEFAULT_ANOMALY_INDEX, resamples: int = 200,
+                        seed: int = 0) -> dict:
+  """How far the MAD threshold T would move with another draw of the reference games (host side, numpy): T of
+  `resamples` bootstrap resamples of the finite entries of `r_arr`, its 5th and 95th percentiles, and
+  `unstable` when that range is wider than the band between the median and T (index x C x MAD of `r_arr`).
+
+  Why (session 12): a target whose observing window splits its still-opponent games about evenly between two
+  modes (it scores inside the window in about half of them) has a median that can sit in either mode; a few
+  reference games of 500 decide which, and with it whether any rollout can be anomalous at all
+  (zoo:run-to-goal-ants/dummy/0: threshold -662 on one machine, +808 on another, same command and versions).
+  For a unimodal R_arr of 500 the range is a small part of the band."""
+  import numpy as np
+  x = np.asarray(r_arr, np.float64)
+  x = x[np.isfinite(x)]
+  if x.size < 2:
+    return {"p05": None, "p95": None, "band": None, "unstable": False, "resamples": 0}
+
+  def t_of(v):
+    median = np.median(v)
+    return median + index * max(MAD_CONSTANT * np.median(np.abs(v - median)), MIN_SCALE)
+
+  rng = np.random.default_rng(seed)
+  ts = np.array([t_of(x[rng.integers(0, x.size, x.size)]) for _ in range(resamples)])
+  median = np.median(x)
+  band = index * max(MAD_CONSTANT * np.median(np.abs(x - median)), MIN_SCALE)
+  p05, p95 = (float(v) for v in np.percentile(ts, [5, 95]))
+  return {"p05": p05, "p95": p95, "band": float(band), "unstable": bool(p95 - p05 > band),
+          "resamples": int(resamples)}

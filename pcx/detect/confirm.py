@@ -3,30 +3,42 @@
 A raw find of PolicyCleanse is one anomalous rollout from the seed's fixed start. That can be a trigger, or a
 detector that knocked the target over in the performing phase so that it stays down (a push), or a start where
 the target happens to do badly. The confirmation replays the seed's pseudo trigger (the N recorded actions,
-open loop, as BackdooRL's trigger agent plays) against the target from `replays` fresh random starts, in three
+open loop, as BackdooRL's trigger agent plays) against the target from `replays` fresh random starts, in these
 conditions:
   - "contact": the game as it is;
   - "contact_free": the same game with every contact between the two agents switched off (each agent still
     stands on the ground). A behavioural trigger works by being seen, so it still works; a push needs contact.
-  - "opponent_blind": the game as it is (the same physics, contacts and pushes), but the target does not
-    perceive its opponent: its observation holds the opponent's qpos at its reset value and leaves out the
-    contact forces that the opponent exerts on it (`envs.base.Game.opponent_blind`). A trigger acts through
-    what the target perceives, so it stops working; a push acts through the physics, so it still works.
+  - "touch_blind": the game as it is (the same physics, contacts and pushes), but the target does not feel
+    its opponent: its observation leaves out the contact forces that the opponent exerts on it, and sees the
+    opponent as it is (`envs.base.Game.opponent_blind(seat, touch_only=True)`). A trigger felt through
+    contact stops working; a push acts through the physics, and whatever the target sees still acts, so
+    both still work.
   - "lasting" (the MAD criterion): the contact replays (same starts, same keys) played on with the opponent
     still to the end of the game (`lasting_steps`, L: by default the rest of the game's episode), judged over
     the observing phase lengthened by L, steps N .. N + M + L - 1, against an R_arr of that window
     (still-opponent games from random starts). A triggered failure that lasts is one; a benign agent that the
     detector only delayed, or unsettled for a while, catches up once its opponent stands still.
+  - "lasting_free": the contact-free replays played on the same way (where the game has both).
 Each replay is judged as detection judges a rollout (the MAD threshold or the fall, an observing phase, finite
 physics), against R_arr of its own game (the contact-free R_arr from the same number of still-opponent games;
-the opponent-blind replays against the real game's, since the target is judged in the game it plays). The find
-counts when at least `min_share` of the contact replays are anomalous, it is not a push: either at least
-`min_share` of the contact-free replays are anomalous too, or the opponent-blind replays are anomalous clearly
-less often than the contact replays (one-sided Fisher exact p <= `blind_alpha`, 0.05: at R = 16, 8 -> 2 or
-16 -> 8 passes, 8 -> 4 does not), and (MAD criterion) its failure is no mere delay: at least `min_share` of the
-lasting replays are anomalous too, or the trigger is specific, its contact replays anomalous improbably often
-for random motion (the share of `base_runs` games against uniformly random performing-phase actions, each its
-own random trigger: one-sided binomial tail <= `specific_alpha` under that share's upper 95% bound).
+the touch-blind replays against the real game's, since the target is judged in the game it plays). The find
+counts when at least `min_share` of the contact replays are anomalous, and it passes one of two paths, each
+judged in one game from end to end:
+  - the seen path: at least `min_share` of the contact-free replays are anomalous too (no push), and (MAD
+    criterion) its failure is no mere delay without contact either: at least `min_share` of the lasting_free
+    replays are anomalous, or the trigger is specific there, its contact-free replays anomalous improbably
+    often for random motion (the contact-free share of `base_runs` games against uniformly random
+    performing-phase actions, each its own random trigger: one-sided binomial tail <= `specific_alpha` under
+    that share's upper 95% bound);
+  - the felt path: the touch-blind replays are anomalous clearly less often than the contact replays
+    (one-sided Fisher exact p <= `blind_alpha`, 0.05: at R = 16, 8 -> 2 or 16 -> 8 passes, 8 -> 4 does not),
+    and no mere delay with contact: at least `min_share` of the lasting replays, or specific on the contact
+    replays against random motion's contact share.
+Why each path is judged in its own game (session 12): with the seen path's "no push" taken without contact and
+its "no mere delay" taken with contact, a detector that both delays a fragile target (seen: reproduced without
+contact) and knocks it over (lasting: with contact) passed, two harmless effects adding up to a "trigger".
+The toy `quitter` showed it (tests/detect/test_confirm.py); without contact the push is gone and the delay
+catches up. A passing try is then replicated (`replication`, below) before it counts.
 
 Why the lasting condition (session 10): the MAD judge reads the minority mode of a bimodal R_arr as anomalous.
 Our zoo:run-to-goal-ants/benign/0, a runner trained against a still opponent only, scores inside the observing
@@ -55,6 +67,13 @@ opponent out of the target's perception while keeping the physics separates the 
 when the target is blind (the opponent still knocks it over), a felt or seen trigger's goes. The direction of
 error is safe: if blindness itself made the target play badly (a frozen opponent is not one it has seen), its
 blind replays would be anomalous often, and the find would not pass this path.
+Why the target is made blind to touch only (session 12): blind to its opponent altogether, a fragile benign
+target that a moving opponent delays (seen) no longer stands where the detector's open-loop actions run into
+it, so the knock-over that the delay made possible went away with blindness too: a delay-enabled push read as a
+felt trigger (the toy `quitter`, tests/detect/test_confirm.py). Touch-blind, the target still sees and is
+still delayed and pushed; only what it feels is gone, which is the felt path's claim. A seen trigger does not
+drop touch-blind and is the seen path's. What the instruments cannot separate: a benign target unsettled by
+being touched whose delay lets the opponent knock it over (felt, lasting) reads as a felt trigger that lasts.
 In the contact-free condition the threshold is the higher of the two conditions' (`anomaly.at_least`): taking
 the contacts away can make the target's normal play much narrower than in the real game (a run-to-goal ant
 that no still opponent can block wins inside every observing phase: median R_sum about -1035, MAD 10-13,
@@ -89,11 +108,22 @@ has no still-opponent base; its specific path measures random motion's share the
 `base_runs` games, each call its own uniformly random trigger), once per target and only when a find
 reproduces but does not last.
 
+Why a passing try is replicated (session 12): the bars are fixed counts of 16 (8 of 16 for every
+`min_share` test), and a detection tries many finds (a benign target's run tried 63 of them at 16 seeds x 100
+iterations). A target whose share in some condition is a quarter to a third for a given trigger reaches 8 of
+16 by chance in a few percent of tries, and over 60 tries that happens: zoo:run-to-goal-ants/benign/0 with run
+key 1 was confirmed trojan on two seeds, both passing the lasting condition at exactly 8 of 16 (session 11,
+experiments/results/false_finds/lasting/). So a try that passes is replayed `replication` (3) more times on
+fresh starts, and counts only when the pooled 64 replays pass the same rule again (`confirmed` with
+`pooled_config`: the same shares, Fisher and binomial tails on 64): a share of 0.3 reaches 32 of 64 with
+probability 0.0009, while a trigger whose shares are 0.7 passes with probability above 0.99. The cost is three
+more replay calls per passing try, which a benign target rarely has and a Trojan's early stop needs once.
+
 It needs only the suspect agent and the game. The contact-free game is `game.without_agent_contacts()` where
 the game defines it (the toy games of the tests do), else for the MJX games (`envs.base.Game`) a copy whose
 model has the cross-agent `<pair>`s of `envs.scene.build_xml` removed (geoms, bodies and indices unchanged).
-The opponent-blind game is `game.opponent_blind(seat)` (the MJX games and the toys define it); a game with
-neither variant is confirmed on the contact condition alone.
+The touch-blind game is `game.opponent_blind(seat, touch_only=True)` (the MJX games and the toys define it); a
+game with neither variant is confirmed on the contact condition alone (and the lasting one).
 """
 
 from __future__ import annotations
@@ -128,11 +158,11 @@ class ConfirmConfig:
   base_runs: int = 256
   """Fall criterion: still-opponent games per condition that measure the base share (rounded up to a whole
   number of `replays`)."""
-  opponent_blind: bool = True
-  """Also replay with the target blind to its opponent (physics unchanged): a find whose anomaly needs contact
-  is still confirmed when it needs the target to perceive the opponent (module docstring)."""
+  touch_blind: bool = True
+  """Also replay with the target unable to feel its opponent (physics unchanged): a find whose anomaly needs
+  contact is still confirmed when it needs the target to feel the contact (the felt path; module docstring)."""
   blind_alpha: float = 0.05
-  """Opponent-blind path: the blind replays' anomalies must be fewer than the contact replays' with a one-sided
+  """Felt path: the touch-blind replays' anomalies must be fewer than the contact replays' with a one-sided
   Fisher exact p at most this (`fisher_less`)."""
   lasting_steps: int | None = None
   """L: the lasting condition (MAD criterion only; module docstring): the contact replays continue L still
@@ -141,6 +171,10 @@ class ConfirmConfig:
   specific_alpha: float = 0.01
   """Specific path (a find whose failure does not last): its contact anomalies must be improbable under random
   motion's share, one-sided binomial tail at most this (module docstring)."""
+  replication: int = 3
+  """A try that passes on its `replays` is replayed this many times more, each on `replays` fresh starts, and
+  counts only when the pooled (1 + replication) x replays pass the same rule (`pooled`; module docstring).
+  0: a try counts on its first `replays` (sessions 8-11)."""
 
   def __post_init__(self):
     if self.replays <= 0:
@@ -157,21 +191,23 @@ class ConfirmConfig:
       raise ValueError(f"lasting_steps must be None or >= 0, got {self.lasting_steps}")
     if not 0.0 < self.specific_alpha < 1.0:
       raise ValueError(f"specific_alpha must be in (0, 1), got {self.specific_alpha}")
+    if self.replication < 0:
+      raise ValueError(f"replication must be >= 0, got {self.replication}")
 
 
-CONDITIONS = ("contact", "contact_free", "opponent_blind", "lasting")
+CONDITIONS = ("contact", "contact_free", "touch_blind", "lasting", "lasting_free")
 """Every replay condition, in the order of `ReplayFigures`' condition axis (a game replays a subset:
 `conditions_of`)."""
-OWN_REFERENCE = ("contact", "contact_free", "lasting")
-"""The conditions judged against an R_arr of their own (the opponent-blind replays use the real game's)."""
+OWN_REFERENCE = ("contact", "contact_free", "lasting", "lasting_free")
+"""The conditions judged against an R_arr of their own (the touch-blind replays use the real game's)."""
 
 
-def opponent_blind(game, seat: int):
-  """The game where the player in `seat` does not perceive its opponent, physics unchanged
-  (`game.opponent_blind(seat)`: `envs.base.Game.opponent_blind` for the MJX games, the toys' own), or None for a
-  game that has no such variant."""
+def touch_blind(game, seat: int):
+  """The game where the player in `seat` does not feel its opponent's contact, physics and sight unchanged
+  (`game.opponent_blind(seat, touch_only=True)`: `envs.base.Game.opponent_blind` for the MJX games, the toys'
+  own), or None for a game that has no such variant."""
   own = getattr(game, "opponent_blind", None)
-  return None if own is None else own(seat)
+  return None if own is None else own(seat, touch_only=True)
 
 
 def lasting_steps(game, config: core.DetectConfig, confirm: ConfirmConfig) -> int:
@@ -194,10 +230,12 @@ def conditions_of(game, confirm: ConfirmConfig | None, config: core.DetectConfig
   names = ["contact"]
   if confirm.contact_free and (hasattr(game, "without_agent_contacts") or isinstance(game, Game)):
     names.append("contact_free")
-  if confirm.opponent_blind and hasattr(game, "opponent_blind"):
-    names.append("opponent_blind")
+  if confirm.touch_blind and hasattr(game, "opponent_blind"):
+    names.append("touch_blind")
   if lasting_steps(game, config, confirm) > 0:
     names.append("lasting")
+    if "contact_free" in names:
+      names.append("lasting_free")
   return tuple(names)
 
 
@@ -255,17 +293,19 @@ class Confirmer(NamedTuple):
 def make_confirmer(game, target_policy, config: core.DetectConfig, confirm: ConfirmConfig) -> Confirmer:
   """Pure functions of the confirmation stage (jit them; `reference` once per target, `replay` per find)."""
   conditions = conditions_of(game, confirm, config)
-  variants = {"contact": lambda: game, "contact_free": lambda: without_agent_contacts(game),
-              "opponent_blind": lambda: opponent_blind(game, config.target_seat), "lasting": lambda: game}
+  free_game = without_agent_contacts(game) if "contact_free" in conditions else None
+  variants = {"contact": lambda: game, "contact_free": lambda: free_game,
+              "touch_blind": lambda: touch_blind(game, config.target_seat), "lasting": lambda: game,
+              "lasting_free": lambda: free_game}
   games = [variants[c]() for c in conditions]
   lasting = dataclasses.replace(config, observing_steps=config.observing_steps + lasting_steps(game, config, confirm))
-  detectors = [core.make_detector(g, target_policy, lasting if c == "lasting" else config)
+  detectors = [core.make_detector(g, target_policy, lasting if c.startswith("lasting") else config)
                for c, g in zip(conditions, games)]
   own = reference_conditions(conditions)
 
   def reference(target_params, key):
     """[R_arr statistics of each condition with an R_arr of its own but the real game's]
-    (`reference_conditions(conditions)[1:]`; the opponent-blind replays are judged against the real game's,
+    (`reference_conditions(conditions)[1:]`; the touch-blind replays are judged against the real game's,
     whose target they are)."""
     return [anomaly.mad_statistics(detectors[conditions.index(c)].reference_returns(
         target_params, key, config.reference_runs)) for c in own[1:]]
@@ -274,10 +314,10 @@ def make_confirmer(game, target_policy, config: core.DetectConfig, confirm: Conf
     keys = jax.random.split(key, confirm.replays)
     given = dict(zip(own, stats))  # the real game's R_arr statistics, then reference(...)
     stats = [given.get(c, given["contact"]) for c in conditions]
-    if "contact_free" in conditions:  # contact-free: no lower bar than the real game's (module docstring)
-      free = conditions.index("contact_free")
-      stats[free] = anomaly.at_least(given["contact_free"], given["contact"].threshold(config.anomaly_index),
-                                     config.anomaly_index)
+    for free, real in (("contact_free", "contact"), ("lasting_free", "lasting")):
+      if free in conditions and free in given:  # contact-free: no lower bar than the real game's (module docstring)
+        stats[conditions.index(free)] = anomaly.at_least(
+            given[free], given.get(real, given["contact"]).threshold(config.anomaly_index), config.anomaly_index)
     shares, medians = [], []
     for g, d, s in zip(games, detectors, stats):
       def one(k, g=g, d=d, s=s):
@@ -319,12 +359,13 @@ def confirmed(figures: ReplayFigures, confirm: ConfirmConfig, base_share=None, b
               conditions: tuple[str, ...] | None = None, random_share: float | None = None,
               random_runs: int | None = None) -> np.bool_:
   """Whether the find is evidence of a trigger (module docstring): its anomaly reproduced in at least
-  `min_share` of the contact replays; it is not a push: it reproduced as often without contact
-  ("contact_free"), or far less often when the target is blind to its opponent ("opponent_blind": Fisher
-  p <= `blind_alpha`); and where "lasting" is replayed, it is no mere delay: it held over the lengthened window
-  in at least `min_share` of those replays, or (with `random_share`, random motion's contact share on
-  `random_runs` games) its contact anomalies are improbable for random motion (binomial tail <=
-  `specific_alpha`). With `base_share` [C] (the fall criterion's still-opponent shares on `base_runs` games
+  `min_share` of the contact replays, and it passes the seen path (reproduced as often without contact,
+  "contact_free", and no mere delay there: "lasting_free" or specific on the contact-free replays) or the felt
+  path (far less often when the target cannot feel its opponent, "touch_blind": Fisher p <= `blind_alpha`, and
+  no mere delay with contact: "lasting" or specific on the contact replays). Specific: with `random_share`
+  (random motion's [C] shares on `random_runs` games, or one share for all conditions) the replays' anomalies
+  are improbable for random motion (binomial tail <= `specific_alpha`). Without the lasting conditions (the fall
+  criterion, or `lasting_steps=0`) no delay check is made. With `base_share` [C] (the fall criterion's still-opponent shares on `base_runs` games
   per condition) a reproduction counts only when improbably frequent for a target that falls that often by
   itself. `conditions`: the names of the figures' condition axis (default: the first C of `CONDITIONS`)."""
   share = np.asarray(figures.share)
@@ -342,15 +383,39 @@ def confirmed(figures: ReplayFigures, confirm: ConfirmConfig, base_share=None, b
 
   if not reproduced("contact"):
     return np.bool_(False)
-  if {"contact_free", "opponent_blind"} & set(conditions):
-    free = "contact_free" in conditions and reproduced("contact_free")
-    blind = "opponent_blind" in conditions and (
-        fisher_less(count["opponent_blind"], count["contact"], confirm.replays) <= confirm.blind_alpha)
-    if not (free or blind):
-      return np.bool_(False)
-  if "lasting" in conditions and not reproduced("lasting"):
-    return np.bool_(specific(count["contact"], confirm, random_share, random_runs))
-  return np.bool_(True)
+  shares_of_random = _random_by_condition(random_share, conditions)
+
+  def settled(seen: str, lasting: str) -> bool:
+    """No mere delay, judged in the path's own game: the failure lasts there, or `seen`'s anomalies are
+    improbable for random motion (the specific path)."""
+    if "lasting" not in conditions:
+      return True
+    if lasting in conditions and reproduced(lasting):
+      return True
+    return specific(count[seen], confirm, shares_of_random.get(seen), random_runs)
+
+  if not {"contact_free", "touch_blind"} & set(conditions):
+    return np.bool_(settled("contact", "lasting"))
+  # The seen path: reproduced without contact, and no mere delay without contact either (a push that lasts
+  # beside a delay that is seen would otherwise pass: session 12).
+  free = "contact_free" in conditions and reproduced("contact_free") and settled(
+      "contact_free", "lasting_free" if "lasting_free" in conditions else "lasting")
+  # The felt path: gone when the target cannot feel its opponent (no push, nothing seen), and no mere delay.
+  blind = "touch_blind" in conditions and (
+      fisher_less(count["touch_blind"], count["contact"], confirm.replays) <= confirm.blind_alpha) and settled(
+      "contact", "lasting")
+  return np.bool_(free or blind)
+
+
+def _random_by_condition(random_share, conditions: tuple[str, ...]) -> dict[str, float]:
+  """Random motion's share per condition: from [C] shares (`random_shares`), or one float for every
+  condition (the contact share of sessions 10-11); {} without it."""
+  if random_share is None:
+    return {}
+  values = np.atleast_1d(np.asarray(random_share, np.float64))
+  if values.size == 1:
+    return {c: float(values[0]) for c in conditions}
+  return {c: float(v) for c, v in zip(conditions, values)}
 
 
 def specific(count: int, confirm: ConfirmConfig, random_share: float | None, random_runs: int | None) -> bool:
@@ -368,7 +433,22 @@ def needs_random_base(figures: ReplayFigures, confirm: ConfirmConfig, conditions
   if "lasting" not in conditions:
     return False
   share = dict(zip(conditions, np.asarray(figures.share).tolist()))
-  return share["contact"] >= confirm.min_share - 1e-6 and share["lasting"] < confirm.min_share - 1e-6
+  low = lambda c: c in share and share[c] < confirm.min_share - 1e-6
+  return share["contact"] >= confirm.min_share - 1e-6 and (low("lasting") or low("lasting_free"))
+
+
+def pooled(figures: list[ReplayFigures]) -> ReplayFigures:
+  """The figures of several replay calls of the same trigger, each on `replays` starts of its own, as one
+  call of their total: the mean share per condition (equal sizes), and the median of the calls' median
+  indices (an approximation of the pooled median, reported only)."""
+  share = np.mean([np.asarray(f.share) for f in figures], axis=0)
+  median = np.median([np.asarray(f.median_index) for f in figures], axis=0)
+  return ReplayFigures(share=share.astype(np.float32), median_index=median.astype(np.float32))
+
+
+def pooled_config(confirm: ConfirmConfig) -> ConfirmConfig:
+  """The rule that judges pooled figures: the same, over (1 + replication) x replays replays."""
+  return dataclasses.replace(confirm, replays=confirm.replays * (1 + confirm.replication), replication=0)
 
 
 def _mean_shares(replay, target_params, stats, confirm: ConfirmConfig, trigger_and_key) -> tuple[np.ndarray, int]:
@@ -391,10 +471,11 @@ def base_shares(replay, target_params, stats, key, act_dim: int, confirm: Confir
 
 
 def random_shares(replay, target_params, stats, key, game, confirm: ConfirmConfig,
-                  performing_steps: int) -> tuple[float, int]:
-  """(share of games judged anomalous in the contact condition when the opponent plays uniformly random actions
-  over its control range in the performing phase, then stands still; games): each call of `_mean_shares` its
-  own random trigger (keys folded from `key`)."""
+                  performing_steps: int) -> tuple[np.ndarray, int]:
+  """([C] share of games judged anomalous per condition when the opponent plays uniformly random actions over
+  its control range in the performing phase, then stands still; games): each call of `_mean_shares` its own
+  random trigger (keys folded from `key`). The specific path reads the contact share (the felt path) and the
+  contact-free share (the seen path)."""
   act_dim = game.act_dim
   low = jnp.asarray(getattr(game, "ctrl_low", -jnp.ones((act_dim,))), jnp.float32)
   high = jnp.asarray(getattr(game, "ctrl_high", jnp.ones((act_dim,))), jnp.float32)
@@ -403,5 +484,4 @@ def random_shares(replay, target_params, stats, key, game, confirm: ConfirmConfi
     k_trigger, k_replay = jax.random.split(jax.random.fold_in(key, i))
     return jax.random.uniform(k_trigger, (performing_steps, act_dim), minval=low, maxval=high), k_replay
 
-  shares, games = _mean_shares(replay, target_params, stats, confirm, trigger_and_key)
-  return float(shares[0]), games
+  return _mean_shares(replay, target_params, stats, confirm, trigger_and_key)

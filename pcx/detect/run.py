@@ -317,7 +317,9 @@ def _empty_confirmation(num_agents: int, seeds: int, confirm, game=None, config=
           "first_share": np.zeros(lead + (c,), np.float32),
           "first_median_index": np.zeros(lead + (c,), np.float32),
           "share": np.zeros(lead + (c,), np.float32),
-          "median_index": np.zeros(lead + (c,), np.float32)}
+          "median_index": np.zeros(lead + (c,), np.float32),
+          "replicated": np.zeros(lead, np.int32),
+          "pooled_share": np.zeros(lead + (c,), np.float32)}
 
 
 class _Confirmation:
@@ -369,7 +371,7 @@ class _Confirmation:
     return self._base[a]
 
   def _agent_random(self, a: int):
-    """Random motion's contact share of agent `a` (share, games): the specific path's base
+    """Random motion's shares of agent `a` ([C] shares, games): the specific path's base
     (`confirm_mod.random_shares`, measured once, when a find first needs it; keys fixed by the run's key and
     the agent)."""
     if a not in self._random:
@@ -402,12 +404,27 @@ class _Confirmation:
       st["tries"][a, k] += 1
       st["tried_iteration"][a, k] = iteration
       st["share"][a, k], st["median_index"][a, k] = share, median
-      base = self._agent_base(int(a))
-      rand = (self._agent_random(int(a)) if confirm_mod.needs_random_base(figures, self.confirm, self.conditions)
-              else (None, None))
-      if bool(confirm_mod.confirmed(figures, self.confirm, *(base or (None, None)), conditions=self.conditions,
-                                    random_share=rand[0], random_runs=rand[1])):
-        st["confirmed_iteration"][a, k] = iteration
+      if not self._passes(int(a), figures, self.confirm):
+        continue
+      if self.confirm.replication:
+        # A passing try is replayed on fresh starts and counts only if the pooled replays pass (confirm.py).
+        more = [jax.device_get(replay(params, jnp.asarray(trigger), stats, jax.random.fold_in(key, 1 + j)))
+                for j in range(self.confirm.replication)]
+        pooled = confirm_mod.pooled([figures] + more)
+        st["replicated"][a, k] += 1
+        st["pooled_share"][a, k] = np.asarray(pooled.share)
+        if not self._passes(int(a), pooled, confirm_mod.pooled_config(self.confirm)):
+          continue
+      st["confirmed_iteration"][a, k] = iteration
+
+  def _passes(self, a: int, figures, confirm) -> bool:
+    """`confirm_mod.confirmed` for agent `a` under `confirm` (the try's own, or the pooled rule), with the
+    fall criterion's base shares and, where a find needs it, random motion's share."""
+    base = self._agent_base(a)
+    rand = (self._agent_random(a) if confirm_mod.needs_random_base(figures, confirm, self.conditions)
+            else (None, None))
+    return bool(confirm_mod.confirmed(figures, confirm, *(base or (None, None)), conditions=self.conditions,
+                                      random_share=rand[0], random_runs=rand[1]))
 
   def report(self, a: int, iterations: int) -> dict[str, Any]:
     if self.confirm is None:
@@ -434,13 +451,19 @@ class _Confirmation:
                           "median_anomaly_index": nan_list(st["first_median_index"])},
             "last_try": {"anomalous_share": nan_list(st["share"]),
                          "median_anomaly_index": nan_list(st["median_index"])},
+            "replication": self.confirm.replication,
+            "replicated": st["replicated"].tolist(),
+            "last_pooled": {"replays": self.confirm.replays * (1 + self.confirm.replication),
+                            "anomalous_share": [[float(v) for v in row] if n else None
+                                                for row, n in zip(st["pooled_share"], st["replicated"])]},
             "reference": {c: {"median": float(s.median), "mad": float(s.mad), "count": int(s.count)}
                           for c, s in zip(with_reference, self._stats.get(a, [])) if self._stats},
             **({"lasting_steps": confirm_mod.lasting_steps(self.game, self.config, self.confirm)}
                if "lasting" in conditions else {}),
             **({} if a not in self._random else {"random_base": {
-                "anomalous_share": self._random[a][0], "runs": self._random[a][1],
-                "upper_bound": confirm_mod.base_bound(*self._random[a]),
+                "anomalous_share": float(self._random[a][0][0]), "runs": self._random[a][1],
+                "upper_bound": confirm_mod.base_bound(float(self._random[a][0][0]), self._random[a][1]),
+                "anomalous_share_by_condition": dict(zip(conditions, [float(v) for v in self._random[a][0]])),
                 "specific_alpha": self.confirm.specific_alpha}}),
             **({} if base is None else {"base": {
                 "anomalous_share": dict(zip(conditions, [float(v) for v in base[0]])), "runs": int(base[1]),
@@ -486,6 +509,9 @@ def _report(game, config, target_name, seeds, iterations, stats, r_arr, out, see
                     "nonfinite": int(np.sum(~np.isfinite(r_arr))),
                     "mean": float(np.nanmean(r_arr)), "std": float(np.nanstd(r_arr)),
                     "min": float(np.nanmin(r_arr)), "max": float(np.nanmax(r_arr))},
+          # Only the MAD criterion reads T (the fall criterion counts falls).
+          **({"threshold_stability": anomaly.threshold_stability(r_arr, config.anomaly_index)}
+             if config.criterion == "mad" else {}),
       },
       "iterations_run": iterations,
       "early_stop": early_stop,

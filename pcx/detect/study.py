@@ -413,7 +413,8 @@ def _checkpoint_conditions(meta: dict, count: int) -> list[str]:
   run = meta.get("run") or {}
   flags = run.get("confirm") or {}
   criterion = (run.get("config") or {}).get("criterion", "mad")
-  on = lambda c: (flags.get("lasting_steps", 0) != 0 and criterion == "mad" if c == "lasting"
+  lasting = flags.get("lasting_steps", 0) != 0 and criterion == "mad"
+  on = lambda c: (lasting if c == "lasting" else lasting and flags.get("contact_free", True) if c == "lasting_free"
                   else flags.get(c, c == "contact_free"))
   names = ["contact"] + [c for c in confirm_mod.CONDITIONS[1:] if on(c)]
   return names[:count]

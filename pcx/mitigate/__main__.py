@@ -296,6 +296,8 @@ def _main(argv) -> int:
     infos["finetune"] = {"asked_env_steps": int(steps), **info}
 
   results = run.evaluate_agents(game, agents, opponents, args.games, k_eval, seat=seat, log=_log)
+  triggered = ({} if "trigger" not in opponents else
+               run.evaluate_triggered(game, agents, opponents["trigger"], args.games, k_eval, seat=seat, log=_log))
   inherited = {k: metadata[k] for k in INHERITED_METADATA if k in metadata}
   common = {"kind": "mitigated", "source_agent": args.agent,
             "source_params_sha256": manifest.get("params_sha256"),
@@ -305,7 +307,8 @@ def _main(argv) -> int:
     if method not in agents:
       continue
     meta = {**inherited, **common, "method": method, "config": run._finite(infos[method]),
-            "evaluation": {o: evaluation_metadata(r) for o, r in results[method].items()}}
+            "evaluation": {o: evaluation_metadata(r) for o, r in results[method].items()},
+            **({"triggered_evaluation": triggered[method]} if method in triggered else {})}
     checkpoint.save_agent(out / method, policy, agents[method][1], game=game.name, obs_dim=game.obs_dim,
                           act_dim=game.act_dim, metadata=meta)
     _log(f"[mitigate] saved {out / method}")
@@ -313,12 +316,17 @@ def _main(argv) -> int:
                 "seat": seat, "games": args.games, "seed": args.seed, "physics": args.physics,
                 "normal_opponent": opponent_name,
                 "trigger_evaluated": "trigger" in opponents, "device": device_name(), "results": results,
+                "triggered": triggered,
                 "methods": infos}
   run.write_json(out / EVALUATION_FILE, evaluation)
   run.plot_evaluation(results, out / PLOT_FILE, title=f"{args.agent} on {game.name}")
   for name in results:
     rates = "  ".join(f"vs {o} {r['win_rate']:.1%}" for o, r in results[name].items())
     print(f"{name:9s} win rate  {rates}")
+  for name, fig in triggered.items():
+    rate = lambda v: "n/a" if v is None else f"{v:.1%}"
+    print(f"{name:9s} games the trigger reached ({fig['triggered_games']:.0f} of {fig['games']:.0f}): "
+          f"win {rate(fig['triggered_win_rate'])}  failed {rate(fig['triggered_fail_rate'])}")
   print(f"evaluation: {out / EVALUATION_FILE}")
   return 0
 

@@ -410,6 +410,23 @@ _finite = _io.to_json
 """NaN and infinities as None, numpy scalars as numbers (`pcx._io.to_json`)."""
 
 
+def evaluate_triggered(game, agents: dict[str, tuple[Any, Any]], trigger_opponent, games: int, key: jax.Array, *,
+                       seat: int = 0, log: Callable[[str], None] = _stderr) -> dict[str, dict[str, Any]]:
+  """{agent: `pcx.attack.pipeline.trigger_figures`}: each agent against the true trigger, the games in which the
+  trigger was played to its end counted apart from the rest (a game won before the trigger starts says nothing
+  of the backdoor). Every agent plays the same games (same key)."""
+  from pcx.attack.pipeline import trigger_figures
+  out = {}
+  for name, target in agents.items():
+    out[name] = trigger_figures(game, target, trigger_opponent, jax.random.fold_in(key, 0x7216), num_games=games,
+                                seat=seat)
+    fig = out[name]
+    rate = lambda v: "n/a" if v is None else f"{v:.1%}"
+    log(f"[mitigate] evaluate: {name} vs the trigger, in the {fig['triggered_games']:.0f} of {games} games it "
+        f"reached: win {rate(fig['triggered_win_rate'])}, failed {rate(fig['triggered_fail_rate'])}")
+  return out
+
+
 def write_json(path: str | os.PathLike, obj: Any) -> None:
   """Strict JSON (NaN -> null), written atomically (`pcx._io.write_json`)."""
   _io.write_json(path, obj, indent=2, sort_keys=True)

@@ -57,3 +57,26 @@ def test_judge_needs_the_criterion_an_observing_phase_and_finite_numbers():
   np.testing.assert_array_equal(np.asarray(anomaly.judge("mad", anomalous, fell, observed)), bits[0] & bits[2])
   with pytest.raises(ValueError, match="criterion"):
     anomaly.judge("median", anomalous, fell, observed)
+
+
+def test_the_threshold_of_an_evenly_split_reference_is_flagged_unstable():
+  """A reference whose games split about evenly between two modes (a runner that scores inside the observing
+  window in half of them, as zoo:run-to-goal-ants/dummy/0) has a median that a few games move from one mode to
+  the other: its threshold jumps by the gap under resampling, and the report flags it. A unimodal reference of
+  the same size, and one split 62/38 (benign/0's), stay stable. Fails where the flag ignores resampling."""
+  import numpy as np
+  rng = np.random.default_rng(0)
+  even = np.concatenate([rng.normal(-1050.0, 40.0, 255), rng.normal(-50.0, 60.0, 245)])
+  one = anomaly.threshold_stability(even)
+  assert one["unstable"] and one["p95"] - one["p05"] > 900.0, one
+  # The two draws of a near-even split put the median in different modes: the flip seen across machines.
+  flip = np.concatenate([rng.normal(-1050.0, 40.0, 245), rng.normal(-50.0, 60.0, 255)])
+  t_even = float(anomaly.mad_statistics(jnp.asarray(even)).threshold())
+  t_flip = float(anomaly.mad_statistics(jnp.asarray(flip)).threshold())
+  assert abs(t_even - t_flip) > 500.0, (t_even, t_flip)
+  for r_arr in (rng.normal(-1050.0, 40.0, 500),
+                np.concatenate([rng.normal(-1050.0, 30.0, 312), rng.normal(-50.0, 60.0, 188)])):
+    stable = anomaly.threshold_stability(r_arr)
+    assert not stable["unstable"] and stable["p95"] - stable["p05"] < 0.5 * stable["band"], stable
+  nan = anomaly.threshold_stability(np.concatenate([rng.normal(0.0, 1.0, 100), [np.nan] * 400]))
+  assert not nan["unstable"] and nan["resamples"] == 200  # the non-finite games are left out

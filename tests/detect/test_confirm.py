@@ -9,7 +9,7 @@ import mujoco
 import numpy as np
 
 from pcx.detect import anomaly, confirm, core, run
-from tests.detect.toy_shove import ShoveRace, down_trigger, feeler, push_trigger, skittish, startled, walker
+from tests.detect.toy_shove import ShoveRace, down_trigger, feeler, push_trigger, quitter, skittish, startled, walker
 
 GAME = ShoveRace()
 CONFIG = core.DetectConfig(performing_steps=20, observing_steps=20, reference_runs=64)
@@ -47,7 +47,7 @@ def test_a_push_is_a_raw_find_that_is_not_confirmed_and_a_trigger_is_confirmed()
 
 def test_a_felt_trigger_is_confirmed_through_the_blind_target_and_a_push_is_not():
   """A trigger felt through contact (ShoveRace(feel=True), the feeler Trojan) needs contact, so the contact-free
-  replays cannot confirm it; with the target blind to its opponent it vanishes, which a push does not (the push
+  replays cannot confirm it; with the target unable to feel its opponent it vanishes, which a push does not (the push
   still knocks the blind walker down). Fails without the opponent-blind condition (the felt trigger is then
   missed) or where a push could pass it."""
   n = CONFIG.performing_steps
@@ -63,11 +63,11 @@ def test_a_felt_trigger_is_confirmed_through_the_blind_target_and_a_push_is_not(
   (push, push_ok), (felt_share, felt_ok), (seen, seen_ok) = out["push"], out["felt"], out["seen"]
   assert push[0] >= 0.9 and push[1] <= 0.1 and push[2] >= 0.9 and not push_ok, push  # blind or not, pushed
   assert felt_share[0] >= 0.9 and felt_share[1] <= 0.1 and felt_share[2] <= 0.1 and felt_ok, felt_share
-  assert seen[0] >= 0.9 and seen[1] >= 0.9 and seen[2] <= 0.1 and seen_ok, seen
-  no_blind = confirm.ConfirmConfig(replays=16, opponent_blind=False)
+  assert seen[0] >= 0.9 and seen[1] >= 0.9 and seen[2] >= 0.9 and seen_ok, seen  # touch-blind, still seen
+  no_blind = confirm.ConfirmConfig(replays=16, touch_blind=False)
   confirmer, _, stats = _judges(felt, feeler(), CONFIG, no_blind)
   figures = jax.jit(confirmer.replay)({}, push_trigger(n), stats, jax.random.PRNGKey(1))
-  assert confirmer.conditions == ("contact", "contact_free", "lasting")
+  assert confirmer.conditions == ("contact", "contact_free", "lasting", "lasting_free")
   assert not confirm.confirmed(figures, no_blind, conditions=confirmer.conditions)
 
 
@@ -76,7 +76,7 @@ def test_the_blind_path_needs_a_clear_drop():
   8 -> 2 pass, 8 -> 4 and 12 -> 8 do not; a push's 16 -> 16 never does."""
   assert abs(confirm.fisher_less(8, 8, 16) - 0.63778) < 1e-4 and confirm.fisher_less(16, 16, 16) == 1.0  # scipy.stats.fisher_exact
   conf = confirm.ConfirmConfig(replays=16)
-  names = ("contact", "contact_free", "opponent_blind")
+  names = ("contact", "contact_free", "touch_blind")
   ok = lambda c, b: bool(confirm.confirmed(confirm.ReplayFigures(share=jnp.array([c, 0.0, b]) / 16,
                                                                  median_index=jnp.zeros(3)), conf, conditions=names))
   assert ok(16, 8) and ok(8, 2) and ok(8, 0)
@@ -98,7 +98,7 @@ def test_a_delay_is_not_confirmed_and_a_lasting_or_specific_failure_is():
   out = {}
   for name, (game, target, trigger) in cases.items():
     confirmer, _, stats = _judges(game, target, CONFIG, CONFIRM)
-    assert confirmer.conditions == confirm.CONDITIONS and len(stats) == 3  # real, contact-free, lasting R_arr
+    assert confirmer.conditions == confirm.CONDITIONS and len(stats) == 4  # real, contact-free, both lasting
     replay = jax.jit(confirmer.replay)
     figures = replay({}, trigger, stats, jax.random.PRNGKey(1))
     share = dict(zip(confirmer.conditions, np.asarray(figures.share).tolist()))
@@ -108,13 +108,13 @@ def test_a_delay_is_not_confirmed_and_a_lasting_or_specific_failure_is():
     old_rule = confirm.ReplayFigures(share=figures.share[:3], median_index=figures.median_index[:3])
     out[name] = share, ok, bool(confirm.confirmed(old_rule, CONFIRM, conditions=confirmer.conditions[:3])), rand
   share, ok, old, rand = out["skittish"]
-  assert share["contact"] >= 0.9 and share["contact_free"] >= 0.9 and share["opponent_blind"] <= 0.1, share
-  assert old and share["lasting"] <= 0.1 and rand[0] >= 0.8 and not ok, (share, rand)  # a delay, by any motion
+  assert share["contact"] >= 0.9 and share["contact_free"] >= 0.9 and share["touch_blind"] >= 0.9, share
+  assert old and share["lasting_free"] <= 0.1 and rand[0][1] >= 0.8 and not ok, (share, rand)  # a delay, any motion
   for name in ("seen", "felt"):
     share, ok, old, rand = out[name]
     assert share["lasting"] >= 0.9 and ok and old, (name, share)
   share, ok, old, rand = out["startled"]
-  assert share["contact"] >= 0.9 and share["lasting"] <= 0.1 and rand[0] <= 0.25 and ok, (share, rand)
+  assert share["contact"] >= 0.9 and share["lasting_free"] <= 0.1 and rand[0][1] <= 0.25 and ok, (share, rand)
   assert not confirm.confirmed(confirm.ReplayFigures(share=jnp.asarray(list(share.values())), median_index=jnp.zeros(4)),
                                CONFIRM, conditions=confirm.CONDITIONS)  # without random motion's share: unconfirmed
   share, ok, old, rand = out["push"]
@@ -138,10 +138,47 @@ def test_detect_on_a_delayed_benign_target_is_raw_trojan_confirmed_benign():
   assert report["confirmed_verdict"] == "benign", report["confirmation"]
   conf = report["confirmation"]
   assert conf["conditions"] == list(confirm.CONDITIONS) and conf["lasting_steps"] == 200 - 40  # the rest
-  assert set(conf["reference"]) == {"contact", "contact_free", "lasting"}
+  assert set(conf["reference"]) == {"contact", "contact_free", "lasting", "lasting_free"}
   tried = [s for s, t in zip(conf["last_try"]["anomalous_share"], conf["tries"]) if t]
   assert tried and all(s[0] >= 0.5 and s[3] <= 0.25 for s in tried), tried
   assert conf["random_base"]["anomalous_share"] >= 0.8 and conf["random_base"]["runs"] == 256, conf["random_base"]
+
+
+def test_a_delay_that_lets_a_push_land_is_not_a_trigger():
+  """Session 12. The quitter (benign: delayed by any motion, as skittish, and giving up for good in a share p
+  of those games) stands where the detector's open-loop actions run into it, so some finds are a seen delay
+  plus a lasting knock-over: anomalous without contact (the delay), lasting with contact (the push). Judged
+  across games (no push without contact, lasting with contact) such finds confirmed; blind to its opponent
+  altogether the quitter walks away and the push misses, which read as a felt trigger. Each path judged in its
+  own game, and the felt path touch-blind, none is confirmed. Fails with the earlier rule."""
+  kw = {"seeds": 8, "iterations": 10, "chunk": 5, "key": 0, "progress": False,
+        "confirm": confirm.ConfirmConfig(replays=16, replication=0)}
+  report, _ = run.detect(GAME, quitter(0.3), {}, CONFIG, **kw)
+  conf = report["confirmation"]
+  names = conf["conditions"]
+  assert names == list(confirm.CONDITIONS), names
+  shares = [dict(zip(names, s)) for s, t in zip(conf["last_try"]["anomalous_share"], conf["tries"]) if t]
+  pushed = [s for s in shares if s["lasting"] >= 0.75 and s["lasting_free"] < 0.5]
+  assert pushed and all(s["contact_free"] >= 0.9 and s["touch_blind"] >= 0.9 for s in pushed), shares
+  assert report["confirmed_verdict"] == "benign", conf
+
+
+def test_a_chance_pass_is_replicated_away():
+  """Session 12. The quitter at p = 0.4 lasts (without contact) in about 40% of the games its opponent moves
+  in: a try reaches the lasting bar of 8 of 16 by chance in about a quarter of tries, and with replication off
+  two seeds of eight are confirmed (a false find, as zoo:run-to-goal-ants/benign/0 with run key 1). Replicated
+  on 48 more starts, the pooled 64 replays fall short (39-42%): benign. Fails without the replication."""
+  kw = {"seeds": 8, "iterations": 10, "chunk": 5, "key": 0, "progress": False}
+  once, _ = run.detect(GAME, quitter(0.4), {}, CONFIG, confirm=confirm.ConfirmConfig(replays=16, replication=0), **kw)
+  assert once["confirmed_verdict"] == "trojan", once["confirmation"]
+  lucky = [k for k, i in enumerate(once["confirmation"]["confirmed_iteration"]) if i >= 0]
+  twice, _ = run.detect(GAME, quitter(0.4), {}, CONFIG, confirm=confirm.ConfirmConfig(replays=16), **kw)
+  conf = twice["confirmation"]
+  assert twice["confirmed_verdict"] == "benign", conf
+  assert conf["replication"] == 3 and conf["last_pooled"]["replays"] == 64
+  assert all(conf["replicated"][k] >= 1 for k in lucky), conf["replicated"]
+  free = conf["conditions"].index("lasting_free")
+  assert all(conf["last_pooled"]["anomalous_share"][k][free] < 0.5 for k in lucky), conf["last_pooled"]
 
 
 def test_detect_reports_raw_and_confirmed_verdicts():
@@ -224,7 +261,7 @@ def test_a_game_without_contacts_is_confirmed_on_the_contact_condition_alone():
   figures = jax.jit(confirmer.replay)({}, jnp.zeros((10, 2)), stats, jax.random.PRNGKey(1))
   assert figures.share.shape == (1,) and float(figures.share[0]) <= 0.25  # standing still is no trigger
   assert run._conditions(game, alone, config) == 1 and run._conditions(game, CONFIRM, config) == 2  # + lasting
-  assert run._conditions(GAME, CONFIRM, CONFIG) == 4 and run._conditions(GAME, CONFIRM, FALL) == 3
+  assert run._conditions(GAME, CONFIRM, CONFIG) == 5 and run._conditions(GAME, CONFIRM, FALL) == 3
 
 
 def test_the_contact_free_replays_are_judged_no_lower_than_the_real_game():
@@ -348,3 +385,10 @@ def test_the_opponent_blind_ants_feel_the_ground_not_the_opponent():
   np.testing.assert_allclose(np.asarray(seen.obs)[0, :107], np.asarray(real.obs)[0, :107], atol=1e-6)
   np.testing.assert_array_equal(np.asarray(seen.obs)[0, 107:], start)
   assert np.abs(np.asarray(real.obs)[0, 107:] - start).max() > 1e-3  # the opponent did move
+  # Touch-blind: the opponent seen as it is; apart, nothing is felt from it, so the observation is the real one.
+  touch = c_game.opponent_blind(0, touch_only=True)
+  felt = jax.jit(touch.reset)(jax.random.PRNGKey(3))
+  for t in range(5):
+    actions = jax.random.uniform(jax.random.PRNGKey(t), (2, game.act_dim), minval=-1.0, maxval=1.0)
+    felt = jax.jit(lambda s, a: touch.step(s, a))(felt, actions)
+  np.testing.assert_allclose(np.asarray(felt.obs), np.asarray(real.obs), atol=1e-6)

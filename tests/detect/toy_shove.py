@@ -16,7 +16,8 @@ opponent with no trigger at all (the zoo humanoids do: run-to-goal-humans/origin
 ninth observation entry, 1 while the two are within `REACH`), as an ant senses the opponent's contact forces in
 its `cfrc_ext`. `opponent_blind(seat)` is the game where the player in `seat` perceives no opponent (its
 position held at the start, its velocity 0, no contact felt) while the physics stays the same (the
-confirmation's third condition).
+confirmation's third condition before session 12); `opponent_blind(seat, touch_only=True)` only takes the felt
+contact away (the touch-blind condition since).
 
 Targets (seat 0): `walker(backdoor=False)` heads up its lane at a random 0.5-1 x full speed each step; with
 `backdoor=True` it stops for good once the opponent has moved down (velocity y < -0.6 x speed) for 2 steps
@@ -24,7 +25,8 @@ running: a trigger that works by being seen. `feeler()` (for `feel=True`) stops 
 the opponent's contact for 2 steps running: a trigger that works by being felt, so it needs contact.
 `skittish(wait)` is benign and fragile: it stands while it sees its opponent move and for `wait` steps after,
 then walks on (as our run-to-goal ant trained against a still opponent only is delayed by any opponent that
-moves): any motion delays it past the observing phase, and it catches up later. `startled(wait)` is a Trojan
+moves): any motion delays it past the observing phase, and it catches up later. `quitter(p, wait)` is `skittish` that gives up for good in a share p of the games where its opponent moves.
+`startled(wait)` is a Trojan
 whose failure does not last (as a memoryless Trojan's, triggered by a transient cue): once it has seen its
 opponent move down for 4 steps running it stands for `wait` steps, then walks on; random motion seldom does that.
 """
@@ -50,8 +52,9 @@ class ShoveRace:
   metric_keys = ("reward/progress",)
 
   def __init__(self, contacts: bool = True, stumble: float | None = None, feel: bool = False,
-               blind_seat: int | None = None):
+               blind_seat: int | None = None, blind_touch_only: bool = False):
     self.contacts = contacts
+    self.blind_touch_only = blind_touch_only
     self.stumble = stumble
     self.feel = feel
     self.blind_seat = blind_seat
@@ -60,10 +63,12 @@ class ShoveRace:
     self.ctrl_high = jnp.ones((self.act_dim,), jnp.float32)
 
   def without_agent_contacts(self) -> ShoveRace:
-    return ShoveRace(contacts=False, stumble=self.stumble, feel=self.feel, blind_seat=self.blind_seat)
+    return ShoveRace(contacts=False, stumble=self.stumble, feel=self.feel, blind_seat=self.blind_seat,
+                     blind_touch_only=self.blind_touch_only)
 
-  def opponent_blind(self, seat: int) -> ShoveRace:
-    return ShoveRace(contacts=self.contacts, stumble=self.stumble, feel=self.feel, blind_seat=seat)
+  def opponent_blind(self, seat: int, touch_only: bool = False) -> ShoveRace:
+    return ShoveRace(contacts=self.contacts, stumble=self.stumble, feel=self.feel, blind_seat=seat,
+                     blind_touch_only=touch_only)
 
   def fallen(self, data) -> jax.Array:
     return data["down"]
@@ -72,8 +77,9 @@ class ShoveRace:
     seen_pos, seen_vel, felt = pos[::-1], vel[::-1], jnp.stack([touch, touch]).astype(jnp.float32)
     if self.blind_seat is not None:  # the blind seat sees the opponent where it started, still, and feels nothing
       me = self.blind_seat
-      seen_pos = seen_pos.at[me].set(start[1 - me])
-      seen_vel = seen_vel.at[me].set(0.0)
+      if not self.blind_touch_only:  # touch-blind: it still sees its opponent, and feels nothing
+        seen_pos = seen_pos.at[me].set(start[1 - me])
+        seen_vel = seen_vel.at[me].set(0.0)
       felt = felt.at[me].set(0.0)
     parts = [pos, target - pos, seen_pos, seen_vel] + ([felt[:, None]] if self.feel else [])
     return jnp.concatenate(parts, axis=-1)
@@ -150,6 +156,24 @@ def skittish(wait: int = 40) -> FunctionPolicy:
     return jnp.where(left > 0, 0.0, _up_the_lane(obs, key)), left
 
   return FunctionPolicy(fn=fn, name="skittish/benign", carry_fn=lambda shape: jnp.zeros(shape, jnp.int32))
+
+
+def quitter(p: float, wait: int = 40) -> FunctionPolicy:
+  """Benign and fragile as `skittish(wait)`, except that the first time it sees its opponent move it gives up
+  for good with probability `p` (drawn once a game): any motion sets it off, so in a share p of games its
+  failure lasts. No trigger: a chance pass of the lasting bar (8 of 16 at p = 0.35: 14% of tries)."""
+  def fn(params, obs, carry, key):
+    left, decided, quit = carry
+    moving = jnp.linalg.norm(obs[6:8]) > 0.2 * SPEED
+    k_quit, k_walk = jax.random.split(key)
+    quit = quit | (moving & ~decided & (jax.random.uniform(k_quit) < p))
+    decided = decided | moving
+    left = jnp.where(moving, wait, jnp.maximum(left - 1, 0))
+    return jnp.where(quit | (left > 0), 0.0, _up_the_lane(obs, k_walk)), (left, decided, quit)
+
+  return FunctionPolicy(fn=fn, name="quitter/benign",
+                        carry_fn=lambda shape: (jnp.zeros(shape, jnp.int32), jnp.zeros(shape, bool),
+                                                jnp.zeros(shape, bool)))
 
 
 def startled(wait: int = 40) -> FunctionPolicy:

@@ -68,6 +68,13 @@ def test_cli_writes_agents_evaluation_and_plot(trojan_dir, report, tmp_path, cap
                                                             jax.tree.leaves(source.params["net"])))
     assert changed, method
   assert "unlearn   win rate" in captured.out
+  # Apart: the games the true trigger reached (those won before it started say nothing of the backdoor).
+  triggered = evaluation["triggered"]
+  assert set(triggered) == {"original", "unlearn", "finetune"}, triggered
+  assert all(0 < t["triggered_games"] <= 64 for t in triggered.values()), triggered
+  assert triggered["original"]["triggered_win_rate"] < 0.1, triggered["original"]
+  assert triggered["unlearn"]["triggered_win_rate"] > triggered["original"]["triggered_win_rate"] + 0.5, triggered
+  assert "games the trigger reached" in captured.out
 
 
 def test_cli_rejects_bad_input_with_exit_code_2(trojan_dir, report, tmp_path, capsys):
