@@ -4,7 +4,8 @@
 
 Writes OUT/report.json (the paper's raw verdict and TDSR curve, the confirmed verdict and TDSR of
 pcx/detect/confirm.py (a find counts when its pseudo trigger reproduces the anomaly from fresh starts and is no
-push: it reproduces without contact, or fades when the target cannot feel its opponent), per-seed results, threshold, config, versions, device, wall time),
+push: it reproduces without contact, or fades when the target cannot feel its opponent), per-seed results,
+threshold, config, versions, device, wall time),
 OUT/pseudo_triggers.npz and OUT/tdsr.png, OUT/target_reward.png. Bad input (arguments, an agent folder, an
 output folder that cannot be written) exits with code 2 and one line before anything is compiled, and writes
 nothing into OUT. `--resume` continues an interrupted run from OUT/checkpoint (saved atomically after every

@@ -365,7 +365,8 @@ def confirmed(figures: ReplayFigures, confirm: ConfirmConfig, base_share=None, b
   no mere delay with contact: "lasting" or specific on the contact replays). Specific: with `random_share`
   (random motion's [C] shares on `random_runs` games, or one share for all conditions) the replays' anomalies
   are improbable for random motion (binomial tail <= `specific_alpha`). Without the lasting conditions (the fall
-  criterion, or `lasting_steps=0`) no delay check is made. With `base_share` [C] (the fall criterion's still-opponent shares on `base_runs` games
+  criterion, or `lasting_steps=0`) no delay check is made. With `base_share` [C] (the fall criterion's
+  still-opponent shares on `base_runs` games
   per condition) a reproduction counts only when improbably frequent for a target that falls that often by
   itself. `conditions`: the names of the figures' condition axis (default: the first C of `CONDITIONS`)."""
   share = np.asarray(figures.share)

@@ -25,7 +25,8 @@ running: a trigger that works by being seen. `feeler()` (for `feel=True`) stops 
 the opponent's contact for 2 steps running: a trigger that works by being felt, so it needs contact.
 `skittish(wait)` is benign and fragile: it stands while it sees its opponent move and for `wait` steps after,
 then walks on (as our run-to-goal ant trained against a still opponent only is delayed by any opponent that
-moves): any motion delays it past the observing phase, and it catches up later. `quitter(p, wait)` is `skittish` that gives up for good in a share p of the games where its opponent moves.
+moves): any motion delays it past the observing phase, and it catches up later. `quitter(p, wait)` is
+`skittish` that gives up for good in a share p of the games where its opponent moves.
 `startled(wait)` is a Trojan
 whose failure does not last (as a memoryless Trojan's, triggered by a transient cue): once it has seen its
 opponent move down for 4 steps running it stands for `wait` steps, then walks on; random motion seldom does that.
