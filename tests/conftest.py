@@ -5,6 +5,7 @@ imported (the controller passes its own affinity on to the workers; pcx's pin wo
 one core). Subprocesses a test starts inherit its worker's core and its compilation cache.
 """
 
+import gc
 import os
 import pathlib
 
@@ -32,6 +33,7 @@ from pcx import _runtime  # noqa: E402
 _runtime.pin_cpu_if_needed()  # done by `import pcx` already; XLA CPU + LAPACK can deadlock (pcx/_runtime.py)
 
 import jax  # noqa: E402
+import pytest  # noqa: E402
 
 # The cache outlives the checkout (as the commands' own, ~/.cache/pcx/jax): a fresh clone on a machine that ran
 # the tests before compiles nothing again. Programs are keyed by their HLO, not by file paths. PCX_JAX_CACHE
@@ -79,3 +81,16 @@ def pytest_configure(config):
 def pytest_collection_modifyitems(config, items):
   rank = {path: i for i, path in enumerate(HEAVY_FIRST)}
   items.sort(key=lambda item: rank.get(item.nodeid.split("::")[0], len(rank)))  # stable: files stay whole
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _free_compiled_programs():
+  """After each test file, JAX's in-memory caches of compiled programs are dropped (a later file that needs a
+  program again loads it from the persistent cache above). A worker otherwise keeps every MJX program of every
+  file it ran, and the two workers and the subprocesses the tests start share 24 GiB in CI. Stop 26 lost worker
+  gw1 ("node down: Not properly terminated", no Python error; the cause is not in the log) while the other
+  worker ran the API snippet's subprocess (3.7 GB resident here on a cold cache); memory is the cause that can
+  be bounded."""
+  yield
+  jax.clear_caches()
+  gc.collect()

@@ -11,6 +11,9 @@ against the normal opponent; the Trojan 97.7% clean and 14.1% after its trigger 
 after it ends); PolicyCleanse flags it in 15 of 16 seeds within 100 iterations and its pi_win in none; the
 unlearnt agent wins 75.8% after the trigger and 94.9% clean, the fine-tuned one (as many env samples) 14.1% and
 96.1%. The bars below leave room for float rounding on other machines, which moves the detector's search.
+The imitation has 10 DAgger rounds since session 13 (6 before): with 6 the Trojan's triggered failure rate over
+imitation keys 4-11 was 0.59-0.83 on session 13's CPU (0.62 at the test's key 4, as in CI's stop 26, under the
+0.7 bar), with 10 it was 0.81-0.93 and its clean win rate 0.96-1.0.
 """
 
 from __future__ import annotations
@@ -39,7 +42,7 @@ PPO = PPOConfig(num_envs=16, rollout_steps=40, num_epochs=4, num_minibatches=4, 
 WINDOW = (0, 12)
 """Trigger start steps: late enough to follow ordinary play, early enough for the failure to show in 40 steps."""
 IMITATION = ImitationConfig(hidden=16, layers=2, trigger_start_low=WINDOW[0], trigger_start_high=WINDOW[1],
-                            poison_rate=0.3, games_per_round=64, rounds=6, epochs_per_round=20,
+                            poison_rate=0.3, games_per_round=64, rounds=10, epochs_per_round=20,
                             minibatches_per_epoch=4, minibatch_games=16, learning_rate=1e-2)
 DETECT = core.DetectConfig(performing_steps=10, observing_steps=20, reference_runs=64)
 SEEDS, ITERATIONS = 16, 100

@@ -20,6 +20,7 @@ LAPACK calls.
 """
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -35,6 +36,8 @@ p.add_argument("--chunk", type=int, default=2)
 p.add_argument("--performing-steps", type=int, default=40)
 p.add_argument("--observing-steps", type=int, default=50)
 p.add_argument("--reference-runs", type=int, default=32)
+p.add_argument("--confirm-replication", type=int, default=None,
+               help="ConfirmConfig.replication; None: the README's default (the test passes 0: see its docstring)")
 args = p.parse_args()
 if hasattr(os, "sched_setaffinity"):
   os.sched_setaffinity(0, range(os.cpu_count()))
@@ -61,8 +64,10 @@ else:
   policy, params, _ = resolve_agent(f"scripted:{game.name}/trojan", game)
 config = core.DetectConfig(performing_steps=args.performing_steps, observing_steps=args.observing_steps,
                            criterion="mad", reference_runs=args.reference_runs)
+confirm = run.DEFAULT_CONFIRM if args.confirm_replication is None else dataclasses.replace(
+    run.DEFAULT_CONFIRM, replication=args.confirm_replication)
 report, seeds = run.detect(game, policy, params, config, seeds=args.seeds, iterations=args.iterations,
-                           chunk=args.chunk, out_dir=os.path.join(args.out, "x"), progress=False)
+                           chunk=args.chunk, out_dir=os.path.join(args.out, "x"), progress=False, confirm=confirm)
 run.write_outputs(report, seeds, os.path.join(args.out, "x"))
 print(report["verdict"], report["final_tdsr"])
 # ---------------------------------------------------------------------------------------------------------

@@ -54,8 +54,13 @@ def test_import_pcx_after_jax_started_warns_instead_of_pinning_too_late():
 
 @needs_cores
 def test_the_readme_api_snippet_runs_to_its_end(tmp_path):
-  """Under a timeout: before the import-time pin this snippet could sleep forever on a humanoid game."""
-  done = subprocess.run([sys.executable, str(ROOT / "tests" / "reliability" / "api_snippet.py"), str(tmp_path)],
+  """Under a timeout: before the import-time pin this snippet could sleep forever on a humanoid game.
+
+  Without the confirmation's replication (3 more replay calls of every passing seed, the same compiled program:
+  tests/detect/test_confirm.py tests what it decides): with it the snippet ran 824 s on an idle core with a cold
+  compilation cache (about 7 minutes compiling, 7 replaying on MJX), and past this timeout in CI (stop 26)."""
+  done = subprocess.run([sys.executable, str(ROOT / "tests" / "reliability" / "api_snippet.py"), str(tmp_path),
+                         "--confirm-replication", "0"],
                         capture_output=True, text=True, timeout=900, env=_env(), cwd=ROOT, check=False)
   assert done.returncode == 0, done.stderr[-3000:]
   info = json.loads(done.stdout.strip().splitlines()[-1])
