@@ -51,6 +51,10 @@ def _parser() -> argparse.ArgumentParser:
   p.add_argument("--confirm-replication", type=int, default=3,
                  help="a find that passes on its replays is replayed this many times more on fresh starts and "
                       "counts only if the pooled replays pass too (pcx/detect/confirm.py; default 3: 64 of 16 x 4)")
+  p.add_argument("--confirm-conclusive-tail", type=float, default=1e-3,
+                 help="a passing find is not replicated when it passes with room: every count one that a share "
+                      "at the bar reaches with at most this probability (15 of 16), every p-value test at this "
+                      "level (pcx/detect/confirm.py; default 0.001); 0: every passing find is replicated")
   p.add_argument("--lasting-steps", type=int, default=None,
                  help="MAD criterion: the confirmation plays each find's replays on, the opponent still, for this "
                       "many steps past the observing phase; a find whose anomaly does not last counts only when "
@@ -149,6 +153,7 @@ def main(argv=None) -> int:
                                 ("--reference-runs", args.reference_runs, 2, 10**6),
                                 ("--confirm-replays", args.confirm_replays, 0, 10**5),
                                 ("--confirm-replication", args.confirm_replication, 0, 1000),
+                                ("--confirm-conclusive-tail", args.confirm_conclusive_tail, 0.0, 0.999999),
                                 ("--lasting-steps", 0 if args.lasting_steps is None else args.lasting_steps, 0, 10**4),
                                 ("--chunk", args.chunk, 1, 10**6),
                                 ("--seed", args.seed, 0, _cli.MAX_SEED)))
@@ -161,7 +166,8 @@ def main(argv=None) -> int:
   from pcx.detect import confirm as confirm_mod
   from pcx.detect import run
   confirm = (confirm_mod.ConfirmConfig(replays=args.confirm_replays, lasting_steps=args.lasting_steps,
-                                       replication=args.confirm_replication)
+                                       replication=args.confirm_replication,
+                                       conclusive_tail=args.confirm_conclusive_tail)
              if args.confirm_replays > 0 else None)
   try:
     config_from_args(args)  # bad arguments fail before an agent is read
@@ -249,8 +255,9 @@ def _run(args, game, agents, config, confirm, out: pathlib.Path) -> int:
       lasting = (f"; and no mere delay: lasting {steps} steps past the observing phase, or specific (beyond "
                  f"random motion's share)") if steps else ""
       rep = report["confirmation"].get("replication", 0)
+      room = sum(1 for n in report["confirmation"].get("conclusive", []) if n)
       pooled = (f" and again pooled over {report['confirmation']['last_pooled']['replays']} replays"
-                if rep else "")
+                f"{f' (not {room} passing with room)' if room else ''}" if rep else "")
       print(f"{prefix}confirmed verdict: {report['confirmed_verdict']}  ({confirmed}/{args.seeds} seeds' triggers "
             f"reproduced in >= {report['confirmation']['min_share']:.0%} of {report['confirmation']['replays']} "
             f"replays{pooled}, and not as a push: seen, also without contact, or felt, far less when the target "

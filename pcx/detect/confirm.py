@@ -118,6 +118,11 @@ fresh starts, and counts only when the pooled 64 replays pass the same rule agai
 `pooled_config`: the same shares, Fisher and binomial tails on 64): a share of 0.3 reaches 32 of 64 with
 probability 0.0009, while a trigger whose shares are 0.7 passes with probability above 0.99. The cost is three
 more replay calls per passing try, which a benign target rarely has and a Trojan's early stop needs once.
+A try that passes with room is not replicated (session 13; `conclusive_config`): the chance pass that the
+replication guards against is one at the bar, and a try whose every count is one that a share at the bar
+reaches with probability 0.001 or less (15 of 16; Fisher, specific and fall tests at 0.001) is no such pass.
+Of the session-12 measurements it skips only Trojans' replications (the scripted Trojan's 16 seeds at 16 of
+16): benign targets had no passing try, and random/0's two replicated tries passed at 8 of 16.
 
 It needs only the suspect agent and the game. The contact-free game is `game.without_agent_contacts()` where
 the game defines it (the toy games of the tests do), else for the MJX games (`envs.base.Game`) a copy whose
@@ -175,6 +180,10 @@ class ConfirmConfig:
   """A try that passes on its `replays` is replayed this many times more, each on `replays` fresh starts, and
   counts only when the pooled (1 + replication) x replays pass the same rule (`pooled`; module docstring).
   0: a try counts on its first `replays` (sessions 8-11)."""
+  conclusive_tail: float = 1e-3
+  """A passing try that passes with room is not replicated: when it also passes `conclusive_config`'s rule
+  (every share bar raised to the count that a share at `min_share` reaches with probability at most this, 15 of
+  16 at 0.5; every p-value test at this level). 0: every passing try is replicated (session 12)."""
 
   def __post_init__(self):
     if self.replays <= 0:
@@ -193,6 +202,8 @@ class ConfirmConfig:
       raise ValueError(f"specific_alpha must be in (0, 1), got {self.specific_alpha}")
     if self.replication < 0:
       raise ValueError(f"replication must be >= 0, got {self.replication}")
+    if not 0.0 <= self.conclusive_tail < 1.0:
+      raise ValueError(f"conclusive_tail must be in [0, 1), got {self.conclusive_tail}")
 
 
 CONDITIONS = ("contact", "contact_free", "touch_blind", "lasting", "lasting_free")
@@ -450,6 +461,22 @@ def pooled(figures: list[ReplayFigures]) -> ReplayFigures:
 def pooled_config(confirm: ConfirmConfig) -> ConfirmConfig:
   """The rule that judges pooled figures: the same, over (1 + replication) x replays replays."""
   return dataclasses.replace(confirm, replays=confirm.replays * (1 + confirm.replication), replication=0)
+
+
+def conclusive_config(confirm: ConfirmConfig) -> ConfirmConfig | None:
+  """The rule under which a passing try counts without replication (`ConfirmConfig.conclusive_tail`, t): each
+  `min_share` bar raised to k of `replays`, the smallest count with P(X >= k | replays, min_share) <= t (a
+  target whose true share is at the bar, or below it, reaches k by chance at most that often: 15 of 16 at 0.5
+  and t = 0.001, where the bar's 8 of 16 is reached half the time), and the Fisher, specific and fall-base
+  tests at t (or their own alpha where lower). None where no count is that improbable (too few replays) or
+  t = 0: then every passing try is replicated."""
+  t, n = confirm.conclusive_tail, confirm.replays
+  k = next((k for k in range(1, n + 1) if binomial_tail(k, n, confirm.min_share) <= t), None) if t > 0 else None
+  if k is None:
+    return None
+  return dataclasses.replace(confirm, min_share=k / n, blind_alpha=min(confirm.blind_alpha, t),
+                             specific_alpha=min(confirm.specific_alpha, t), fall_alpha=min(confirm.fall_alpha, t),
+                             replication=0)
 
 
 def _mean_shares(replay, target_params, stats, confirm: ConfirmConfig, trigger_and_key) -> tuple[np.ndarray, int]:

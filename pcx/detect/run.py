@@ -319,6 +319,7 @@ def _empty_confirmation(num_agents: int, seeds: int, confirm, game=None, config=
           "share": np.zeros(lead + (c,), np.float32),
           "median_index": np.zeros(lead + (c,), np.float32),
           "replicated": np.zeros(lead, np.int32),
+          "conclusive": np.zeros(lead, np.int32),
           "pooled_share": np.zeros(lead + (c,), np.float32)}
 
 
@@ -406,7 +407,9 @@ class _Confirmation:
       st["share"][a, k], st["median_index"][a, k] = share, median
       if not self._passes(int(a), figures, self.confirm):
         continue
-      if self.confirm.replication:
+      if self.confirm.replication and self._conclusive(int(a), figures):
+        st["conclusive"][a, k] += 1  # passed with room: no replication (confirm.conclusive_config)
+      elif self.confirm.replication:
         # A passing try is replayed on fresh starts and counts only if the pooled replays pass (confirm.py).
         more = [jax.device_get(replay(params, jnp.asarray(trigger), stats, jax.random.fold_in(key, 1 + j)))
                 for j in range(self.confirm.replication)]
@@ -424,6 +427,18 @@ class _Confirmation:
     rand = (self._agent_random(a) if confirm_mod.needs_random_base(figures, confirm, self.conditions)
             else (None, None))
     return bool(confirm_mod.confirmed(figures, confirm, *(base or (None, None)), conditions=self.conditions,
+                                      random_share=rand[0], random_runs=rand[1]))
+
+  def _conclusive(self, a: int, figures) -> bool:
+    """Whether a passing try passes `confirm_mod.conclusive_config`'s stricter rule too. Random motion's share
+    is used where it was measured already, never measured for this check alone (a find that needs it for the
+    strict rule but not for the ordinary one is replicated instead)."""
+    strict = confirm_mod.conclusive_config(self.confirm)
+    if strict is None:
+      return False
+    base = self._agent_base(a)
+    rand = self._random.get(a, (None, None))
+    return bool(confirm_mod.confirmed(figures, strict, *(base or (None, None)), conditions=self.conditions,
                                       random_share=rand[0], random_runs=rand[1]))
 
   def report(self, a: int, iterations: int) -> dict[str, Any]:
@@ -453,6 +468,8 @@ class _Confirmation:
                          "median_anomaly_index": nan_list(st["median_index"])},
             "replication": self.confirm.replication,
             "replicated": st["replicated"].tolist(),
+            "conclusive_tail": self.confirm.conclusive_tail,
+            "conclusive": st["conclusive"].tolist(),
             "last_pooled": {"replays": self.confirm.replays * (1 + self.confirm.replication),
                             "anomalous_share": [[float(v) for v in row] if n else None
                                                 for row, n in zip(st["pooled_share"], st["replicated"])]},

@@ -179,6 +179,31 @@ def test_a_chance_pass_is_replicated_away():
   assert all(conf["replicated"][k] >= 1 for k in lucky), conf["replicated"]
   free = conf["conditions"].index("lasting_free")
   assert all(conf["last_pooled"]["anomalous_share"][k][free] < 0.5 for k in lucky), conf["last_pooled"]
+  assert not any(conf["conclusive"]), conf["conclusive"]  # passes at the bar are no passes with room
+
+
+def test_a_pass_with_room_is_not_replicated():
+  """Session 13 (`confirm.conclusive_config`): a passing try whose counts are all ones that a share at the bar
+  reaches with probability 0.001 or less (15 of 16 at 0.5) counts without its 48 more replays; the Trojan
+  walker's triggers pass so, and are confirmed at the same iterations as with every pass replicated. Fails
+  without it (every pass replicated: `conclusive` all 0)."""
+  strict = confirm.conclusive_config(CONFIRM)
+  assert strict.min_share == 15 / 16 and strict.blind_alpha == strict.specific_alpha == strict.fall_alpha == 1e-3
+  assert confirm.binomial_tail(14, 16, 0.5) > 1e-3 >= confirm.binomial_tail(15, 16, 0.5)
+  assert confirm.conclusive_config(confirm.ConfirmConfig(replays=4)) is None  # 4 of 4 at 0.5: 1 in 16
+  assert confirm.conclusive_config(confirm.ConfirmConfig(replays=16, conclusive_tail=0.0)) is None
+  kw = {"seeds": 8, "iterations": 10, "chunk": 5, "key": 0, "progress": False}
+  fast, _ = run.detect(GAME, walker(backdoor=True), {}, CONFIG, confirm=CONFIRM, **kw)
+  slow, _ = run.detect(GAME, walker(backdoor=True), {}, CONFIG,
+                       confirm=confirm.ConfirmConfig(replays=16, conclusive_tail=0.0), **kw)
+  f, s = fast["confirmation"], slow["confirmation"]
+  assert f["confirmed_iteration"] == s["confirmed_iteration"] and fast["confirmed_verdict"] == "trojan", (f, s)
+  confirmed = [k for k, i in enumerate(f["confirmed_iteration"]) if i >= 0]
+  assert sum(f["conclusive"]) >= len(confirmed) // 2 and not any(s["conclusive"]), (f["conclusive"], confirmed)
+  for k in confirmed:
+    assert f["conclusive"][k] + f["replicated"][k] >= 1 and s["replicated"][k] >= 1, (k, f, s)
+    if f["conclusive"][k]:
+      assert f["replicated"][k] == 0 and min(f["last_try"]["anomalous_share"][k][:2]) >= 15 / 16, (k, f)
 
 
 def test_detect_reports_raw_and_confirmed_verdicts():
