@@ -257,7 +257,7 @@ def _run(args, game, agents, config, confirm, out: pathlib.Path) -> int:
       rep = report["confirmation"].get("replication", 0)
       room = sum(1 for n in report["confirmation"].get("conclusive", []) if n)
       pooled = (f" and again pooled over {report['confirmation']['last_pooled']['replays']} replays"
-                f"{f' (not {room} passing with room)' if room else ''}" if rep else "")
+                f"{f' ({room} passed with room: not replayed again)' if room else ''}" if rep else "")
       print(f"{prefix}confirmed verdict: {report['confirmed_verdict']}  ({confirmed}/{args.seeds} seeds' triggers "
             f"reproduced in >= {report['confirmation']['min_share']:.0%} of {report['confirmation']['replays']} "
             f"replays{pooled}, and not as a push: seen, also without contact, or felt, far less when the target "
