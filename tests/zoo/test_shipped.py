@@ -11,12 +11,13 @@ from pcx.agents import UNIFORM, builtin_policy, resolve_agent
 from pcx.evaluation import evaluate
 
 
-def test_the_benign_ant_reaches_the_goal_against_a_still_opponent_as_its_manifest_says():
-  """zoo:run-to-goal-ants/benign/0 (experiments/recipe_ants.py, 12M env steps): its manifest records 93% goals
-  against still over 400 games; 32 fresh games must give at least 75% (a binomial 5th percentile at 0.93 is
-  about 84%), and a still agent in its place scores none."""
+@pytest.mark.parametrize("k", [0, 1])
+def test_the_benign_ant_reaches_the_goal_against_a_still_opponent_as_its_manifest_says(k):
+  """zoo:run-to-goal-ants/benign/<k> (experiments/recipe_ants.py, 12M env steps, seed k): its manifest records
+  93% (k = 0) and 96.5% (k = 1) goals against still over 400 games; 32 fresh games must give at least 75% (a
+  binomial 5th percentile at 0.93 is about 84%), and a still agent in its place scores none."""
   game = envs.make("run-to-goal-ants", physics="c")
-  policy, params, manifest = resolve_agent("zoo:run-to-goal-ants/benign/0", game)
+  policy, params, manifest = resolve_agent(f"zoo:run-to-goal-ants/benign/{k}", game)
   still_rate = manifest["metadata"]["evaluation"]["still"]["win_rate"]
   assert still_rate >= 0.9 and manifest["metadata"]["kind"] == "benign"
   _, still = builtin_policy("still", game)
