@@ -420,12 +420,17 @@ class _Confirmation:
           continue
       st["confirmed_iteration"][a, k] = iteration
 
-  def _passes(self, a: int, figures, confirm) -> bool:
+  def _passes(self, a: int, figures, confirm, measure_random: bool = True) -> bool:
     """`confirm_mod.confirmed` for agent `a` under `confirm` (the try's own, or the pooled rule), with the
-    fall criterion's base shares and, where a find needs it, random motion's share."""
+    fall criterion's base shares and, where a find needs it, random motion's share (`measure_random=False`:
+    only if it was measured already)."""
     base = self._agent_base(a)
-    rand = (self._agent_random(a) if confirm_mod.needs_random_base(figures, confirm, self.conditions)
-            else (None, None))
+    if not measure_random:
+      rand = self._random.get(a, (None, None))
+    elif confirm_mod.needs_random_base(figures, confirm, self.conditions):
+      rand = self._agent_random(a)
+    else:
+      rand = (None, None)
     return bool(confirm_mod.confirmed(figures, confirm, *(base or (None, None)), conditions=self.conditions,
                                       random_share=rand[0], random_runs=rand[1]))
 
@@ -434,12 +439,7 @@ class _Confirmation:
     is used where it was measured already, never measured for this check alone (a find that needs it for the
     strict rule but not for the ordinary one is replicated instead)."""
     strict = confirm_mod.conclusive_config(self.confirm)
-    if strict is None:
-      return False
-    base = self._agent_base(a)
-    rand = self._random.get(a, (None, None))
-    return bool(confirm_mod.confirmed(figures, strict, *(base or (None, None)), conditions=self.conditions,
-                                      random_share=rand[0], random_runs=rand[1]))
+    return strict is not None and self._passes(a, figures, strict, measure_random=False)
 
   def report(self, a: int, iterations: int) -> dict[str, Any]:
     if self.confirm is None:
