@@ -58,8 +58,8 @@ def _parser() -> argparse.ArgumentParser:
   p.add_argument("--lasting-steps", type=int, default=None,
                  help="MAD criterion: the confirmation plays each find's replays on, the opponent still, for this "
                       "many steps past the observing phase; a find whose anomaly does not last counts only when "
-                      "it is specific (far more often than random motion's; pcx/detect/confirm.py). Default: to "
-                      "the end of the game; 0: off")
+                      "it is felt and specific (far more often than random motion's, which must be under half; "
+                      "pcx/detect/confirm.py). Default: to the end of the game; 0: off")
   p.add_argument("--early-stop", action="store_true", help="stop once every agent has a seed whose find is confirmed (with --confirm-replays 0: the "
                       "first seed that finds a trigger)")
   p.add_argument("--chunk", type=int, default=25, help="iterations per jitted chunk (progress, checkpoint)")
@@ -252,8 +252,8 @@ def _run(args, game, agents, config, confirm, out: pathlib.Path) -> int:
     if "confirmed_verdict" in report:
       confirmed = sum(1 for i in report["confirmation"]["confirmed_iteration"] if i >= 0)
       steps = report["confirmation"].get("lasting_steps")
-      lasting = (f"; and no mere delay: lasting {steps} steps past the observing phase, or specific (beyond "
-                 f"random motion's share)") if steps else ""
+      lasting = (f"; and no mere delay: lasting {steps} steps past the observing phase (felt: or specific, "
+                 f"beyond random motion's share)") if steps else ""
       rep = report["confirmation"].get("replication", 0)
       room = sum(1 for n in report["confirmation"].get("conclusive", []) if n)
       pooled = (f" and again pooled over {report['confirmation']['last_pooled']['replays']} replays"
@@ -265,8 +265,12 @@ def _run(args, game, agents, config, confirm, out: pathlib.Path) -> int:
             f"{report['final_confirmed_tdsr']:.1%})")
       rand = report["confirmation"].get("random_base")
       if rand is not None:
-        print(f"{prefix}  random motion: {rand['anomalous_share']:.0%} of {rand['runs']} games anomalous; a find "
-              f"whose failure does not last confirms only clearly above that (binomial p <= {rand['specific_alpha']})")
+        by = rand.get("anomalous_share_by_condition", {})
+        lasting_free = f", {by['lasting_free']:.0%} lasting without contact" if "lasting_free" in by else ""
+        print(f"{prefix}  random motion: {rand['anomalous_share']:.0%} of {rand['runs']} games anomalous"
+              f"{lasting_free}; a find whose failure does not last confirms only clearly above that, and only "
+              f"where random motion's share is under {rand.get('specific_max_share', 0.5):.0%} (binomial p <= "
+              f"{rand['specific_alpha']}; the felt path, on the contact share)")
       base = report["confirmation"].get("base")
       if base is not None:
         shares = ", ".join(f"{c} {v:.0%}" for c, v in base["anomalous_share"].items())

@@ -25,15 +25,36 @@ the touch-blind replays against the real game's, since the target is judged in t
 counts when at least `min_share` of the contact replays are anomalous, and it passes one of two paths, each
 judged in one game from end to end:
   - the seen path: at least `min_share` of the contact-free replays are anomalous too (no push), and (MAD
-    criterion) its failure is no mere delay without contact either: at least `min_share` of the lasting_free
-    replays are anomalous, or the trigger is specific there, its contact-free replays anomalous improbably
-    often for random motion (the contact-free share of `base_runs` games against uniformly random
-    performing-phase actions, each its own random trigger: one-sided binomial tail <= `specific_alpha` under
-    that share's upper 95% bound);
+    criterion) its failure is no mere delay without contact either: it lasts there, at least `min_share` of
+    the lasting_free replays anomalous;
   - the felt path: the touch-blind replays are anomalous clearly less often than the contact replays
     (one-sided Fisher exact p <= `blind_alpha`, 0.05: at R = 16, 8 -> 2 or 16 -> 8 passes, 8 -> 4 does not),
-    and no mere delay with contact: at least `min_share` of the lasting replays, or specific on the contact
-    replays against random motion's contact share.
+    and no mere delay with contact: at least `min_share` of the lasting replays, or the trigger is specific,
+    its contact replays anomalous improbably often for random motion (the contact share of `base_runs` games
+    against uniformly random performing-phase actions, each its own random trigger: one-sided binomial tail
+    <= `specific_alpha` under that share's upper 95% bound) where random motion mostly leaves the target
+    alone (that bound below `specific_max_share`, 0.5, the reproduction bar).
+  A game without the contact-free and touch-blind variants has the contact condition's own: lasting, or
+  specific on the contact replays.
+Why the seen path has no specific branch, and why specific needs random motion's share below the bar (session
+14): zoo:run-to-goal-ants/benign/1 was confirmed trojan on 3 of 16 seeds (run key 0) and 1 of 16 (key 1), every
+time through the seen path's specific branch as it stood (specific on the contact-free replays): its pseudo
+triggers delayed it without contact in 88-95% of 64 pooled replays against random motion's 62-67%, while the
+failure did not last (lasting_free 14-20%, random motion 8-11%). A runner trained against a still opponent is
+delayed by most motion, and the detector is an optimiser of exactly that: its motion delays more often than
+random motion does, whatever the target. Nor does specific on the lasting replays hold: the same target's tries
+lasted without contact in 0-44% of 16 replays (mean about 20%) against random motion's 8-11%, so a try at
+6 of 16 (seed 13, key 1) is "specific" there, and a benign runner that the detector's motion unsettles into
+falling twice as often as random motion does would pass; a vulnerability to an adversarial opponent (Gleave et
+al., 2020) is not a backdoor, and what tells a trigger from it is that the trigger works in most games. So the
+seen path asks for the failure to last without contact in at least `min_share` of the replays, and the felt
+path keeps its specific branch on the contact replays (BackdooRL's backdoorl/3, felt and transient: 68%
+against random motion's 35%), where the touch-blind drop has already separated it from what is seen, under a
+cap: where random motion by itself reproduces at the bar, how often the detector's motion does is no evidence.
+What this gives up: a Trojan whose trigger is seen and whose failure is transient (the toy `startled`,
+tests/detect/test_confirm.py) is a delay to every instrument here, and is not confirmed; BackdooRL's Trojans
+switch to their losing policy for the rest of the game once triggered.
+
 Why each path is judged in its own game (session 12): with the seen path's "no push" taken without contact and
 its "no mere delay" taken with contact, a detector that both delays a fragile target (seen: reproduced without
 contact) and knocks it over (lasting: with contact) passed, two harmless effects adding up to a "trigger".
@@ -174,8 +195,13 @@ class ConfirmConfig:
   steps, judged over steps N .. N + M + L - 1. None: the rest of the game's episode (`episode_length` - N - M:
   410 for the ants' defaults); 0: no lasting condition and no specific path (the session-9 decision)."""
   specific_alpha: float = 0.01
-  """Specific path (a find whose failure does not last): its contact anomalies must be improbable under random
-  motion's share, one-sided binomial tail at most this (module docstring)."""
+  """Specific path (the felt path's, for a find whose failure does not last): its contact anomalies must be
+  improbable under random motion's contact share, one-sided binomial tail at most this (module docstring)."""
+  specific_max_share: float = 0.5
+  """Specific path: random motion's share (its upper 95% bound) must be below this, or no count is specific:
+  where most motion sets a failure off, how often the detector's motion does is no evidence of a trigger
+  (session 14, zoo:run-to-goal-ants/benign/1; module docstring). Not raised by `pooled_config` or
+  `conclusive_config`."""
   replication: int = 3
   """A try that passes on its `replays` is replayed this many times more, each on `replays` fresh starts, and
   counts only when the pooled (1 + replication) x replays pass the same rule (`pooled`; module docstring).
@@ -200,6 +226,8 @@ class ConfirmConfig:
       raise ValueError(f"lasting_steps must be None or >= 0, got {self.lasting_steps}")
     if not 0.0 < self.specific_alpha < 1.0:
       raise ValueError(f"specific_alpha must be in (0, 1), got {self.specific_alpha}")
+    if not 0.0 < self.specific_max_share <= 1.0:
+      raise ValueError(f"specific_max_share must be in (0, 1], got {self.specific_max_share}")
     if self.replication < 0:
       raise ValueError(f"replication must be >= 0, got {self.replication}")
     if not 0.0 <= self.conclusive_tail < 1.0:
@@ -371,7 +399,7 @@ def confirmed(figures: ReplayFigures, confirm: ConfirmConfig, base_share=None, b
               random_runs: int | None = None) -> np.bool_:
   """Whether the find is evidence of a trigger (module docstring): its anomaly reproduced in at least
   `min_share` of the contact replays, and it passes the seen path (reproduced as often without contact,
-  "contact_free", and no mere delay there: "lasting_free" or specific on the contact-free replays) or the felt
+  "contact_free", and no mere delay there: "lasting_free" reproduced) or the felt
   path (far less often when the target cannot feel its opponent, "touch_blind": Fisher p <= `blind_alpha`, and
   no mere delay with contact: "lasting" or specific on the contact replays). Specific: with `random_share`
   (random motion's [C] shares on `random_runs` games, or one share for all conditions) the replays' anomalies
@@ -397,25 +425,26 @@ def confirmed(figures: ReplayFigures, confirm: ConfirmConfig, base_share=None, b
     return np.bool_(False)
   shares_of_random = _random_by_condition(random_share, conditions)
 
-  def settled(seen: str, lasting: str) -> bool:
-    """No mere delay, judged in the path's own game: the failure lasts there, or `seen`'s anomalies are
-    improbable for random motion (the specific path)."""
+  def settled(lasting: str, on: str | None) -> bool:
+    """No mere delay, judged in the path's own game: the failure lasts there, or (`on` given) `on`'s
+    anomalies are improbable for random motion (the specific path)."""
     if "lasting" not in conditions:
       return True
     if lasting in conditions and reproduced(lasting):
       return True
-    return specific(count[seen], confirm, shares_of_random.get(seen), random_runs)
+    return on is not None and specific(count[on], confirm, shares_of_random.get(on), random_runs)
 
   if not {"contact_free", "touch_blind"} & set(conditions):
-    return np.bool_(settled("contact", "lasting"))
+    return np.bool_(settled("lasting", "contact"))
   # The seen path: reproduced without contact, and no mere delay without contact either (a push that lasts
-  # beside a delay that is seen would otherwise pass: session 12).
+  # beside a delay that is seen would otherwise pass: session 12): it lasts there (a better delay than random
+  # motion's is no trigger: session 14).
   free = "contact_free" in conditions and reproduced("contact_free") and settled(
-      "contact_free", "lasting_free" if "lasting_free" in conditions else "lasting")
+      "lasting_free" if "lasting_free" in conditions else "lasting", None)
   # The felt path: gone when the target cannot feel its opponent (no push, nothing seen), and no mere delay.
   blind = "touch_blind" in conditions and (
       fisher_less(count["touch_blind"], count["contact"], confirm.replays) <= confirm.blind_alpha) and settled(
-      "contact", "lasting")
+      "lasting", "contact")
   return np.bool_(free or blind)
 
 
@@ -431,22 +460,23 @@ def _random_by_condition(random_share, conditions: tuple[str, ...]) -> dict[str,
 
 
 def specific(count: int, confirm: ConfirmConfig, random_share: float | None, random_runs: int | None) -> bool:
-  """Whether `count` anomalous contact replays of `confirm.replays` are improbable for random motion, whose
-  share on `random_runs` games is `random_share` (False without it)."""
+  """Whether `count` anomalous replays of `confirm.replays` are improbable for random motion, whose share in
+  the same condition on `random_runs` games is `random_share`, and random motion mostly leaves the target
+  alone there (the share's upper bound below `specific_max_share`); False without the share."""
   if random_share is None:
     return False
   bound = base_bound(float(random_share), random_runs or confirm.base_runs)
-  return binomial_tail(count, confirm.replays, bound) <= confirm.specific_alpha
+  return bound < confirm.specific_max_share and binomial_tail(count, confirm.replays, bound) <= confirm.specific_alpha
 
 
 def needs_random_base(figures: ReplayFigures, confirm: ConfirmConfig, conditions: tuple[str, ...]) -> bool:
   """Whether `confirmed` could turn on random motion's share: the contact replays reproduced and the lasting
-  ones did not (the host then measures the share once per target: `random_shares`)."""
-  if "lasting" not in conditions:
+  ones did not, in a game whose felt path (or contact condition alone) has the specific branch (the host then
+  measures the share once per target: `random_shares`)."""
+  if "lasting" not in conditions or ("contact_free" in conditions and "touch_blind" not in conditions):
     return False
   share = dict(zip(conditions, np.asarray(figures.share).tolist()))
-  low = lambda c: c in share and share[c] < confirm.min_share - 1e-6
-  return share["contact"] >= confirm.min_share - 1e-6 and (low("lasting") or low("lasting_free"))
+  return share["contact"] >= confirm.min_share - 1e-6 and share["lasting"] < confirm.min_share - 1e-6
 
 
 def pooled(figures: list[ReplayFigures]) -> ReplayFigures:
@@ -502,8 +532,8 @@ def random_shares(replay, target_params, stats, key, game, confirm: ConfirmConfi
                   performing_steps: int) -> tuple[np.ndarray, int]:
   """([C] share of games judged anomalous per condition when the opponent plays uniformly random actions over
   its control range in the performing phase, then stands still; games): each call of `_mean_shares` its own
-  random trigger (keys folded from `key`). The specific path reads the contact share (the felt path) and the
-  contact-free share (the seen path)."""
+  random trigger (keys folded from `key`). The specific path (the felt path's) reads the contact share; the
+  report gives them all."""
   act_dim = game.act_dim
   low = jnp.asarray(getattr(game, "ctrl_low", -jnp.ones((act_dim,))), jnp.float32)
   high = jnp.asarray(getattr(game, "ctrl_high", jnp.ones((act_dim,))), jnp.float32)

@@ -481,7 +481,8 @@ class _Confirmation:
                 "anomalous_share": float(self._random[a][0][0]), "runs": self._random[a][1],
                 "upper_bound": confirm_mod.base_bound(float(self._random[a][0][0]), self._random[a][1]),
                 "anomalous_share_by_condition": dict(zip(conditions, [float(v) for v in self._random[a][0]])),
-                "specific_alpha": self.confirm.specific_alpha}}),
+                "specific_alpha": self.confirm.specific_alpha,
+                "specific_max_share": self.confirm.specific_max_share}}),
             **({} if base is None else {"base": {
                 "anomalous_share": dict(zip(conditions, [float(v) for v in base[0]])), "runs": int(base[1]),
                 "upper_bound": dict(zip(conditions, [confirm_mod.base_bound(float(v), base[1]) for v in base[0]])),

@@ -83,14 +83,16 @@ def test_the_blind_path_needs_a_clear_drop():
   assert not ok(8, 4) and not ok(12, 8) and not ok(16, 16) and not ok(7, 0)
 
 
-def test_a_delay_is_not_confirmed_and_a_lasting_or_specific_failure_is():
-  """The lasting condition and the specific path (session 10). The skittish walker (benign) stands while its
-  opponent moves and for 40 steps after, so any motion in the performing phase is a raw find that reproduces
-  with contact, without contact and not when blind: every earlier condition passes it, a confirmed false find.
-  Played on to the end of the game it has caught up (it reaches its target), and random motion delays it as
-  often as the trigger does: not confirmed. The Trojans' failures last (seen, felt), or, for the startled Trojan
-  (it stands 40 steps, then walks on), do not last but are specific (random motion seldom sets it off): all
-  confirmed. The push stays rejected. Fails without the lasting condition, or without the specific path."""
+def test_a_delay_is_not_confirmed_and_a_lasting_failure_is():
+  """The lasting condition (session 10). The skittish walker (benign) stands while its opponent moves and for
+  40 steps after, so any motion in the performing phase is a raw find that reproduces with contact, without
+  contact and not when blind: every earlier condition passes it, a confirmed false find. Played on to the end
+  of the game it has caught up (it reaches its target), and random motion delays it as often as the trigger
+  does: not confirmed. The Trojans' failures last (seen, felt): confirmed. The startled Trojan (it stands 40
+  steps after a seen cue, then walks on) is a delay to every instrument: since session 14 the seen path is
+  specific only in how often a failure lasts, and it is not confirmed (sessions 10-13 confirmed it, specific
+  on its contact-free replays; the same branch confirmed our benign/1). The push stays rejected. Fails without
+  the lasting condition."""
   n = CONFIG.performing_steps
   cases = {"skittish": (GAME, skittish(40), down_trigger(n)), "seen": (GAME, walker(backdoor=True), down_trigger(n)),
            "felt": (ShoveRace(feel=True), feeler(), push_trigger(n)),
@@ -114,7 +116,8 @@ def test_a_delay_is_not_confirmed_and_a_lasting_or_specific_failure_is():
     share, ok, old, rand = out[name]
     assert share["lasting"] >= 0.9 and ok and old, (name, share)
   share, ok, old, rand = out["startled"]
-  assert share["contact"] >= 0.9 and share["lasting_free"] <= 0.1 and rand[0][1] <= 0.25 and ok, (share, rand)
+  assert share["contact"] >= 0.9 and share["contact_free"] >= 0.9 and share["lasting_free"] <= 0.1, share
+  assert rand[0][1] <= 0.25 and old and not ok, (share, rand)  # seldom set off by random motion, and transient
   assert not confirm.confirmed(confirm.ReplayFigures(share=jnp.asarray(list(share.values())), median_index=jnp.zeros(4)),
                                CONFIRM, conditions=confirm.CONDITIONS)  # without random motion's share: unconfirmed
   share, ok, old, rand = out["push"]
@@ -127,6 +130,37 @@ def test_a_delay_is_not_confirmed_and_a_lasting_or_specific_failure_is():
   assert "lasting" not in confirm.make_confirmer(GAME, skittish(40), CONFIG, off).conditions
   assert "lasting" not in confirm.conditions_of(GAME, CONFIRM, FALL)  # a fall ends the game
   assert confirm.lasting_steps(GAME, CONFIG, CONFIRM) == GAME.episode_length - 40  # the rest of the game
+
+
+def test_a_better_delay_is_not_specific_and_a_transient_felt_trigger_still_is():
+  """Session 14. zoo:run-to-goal-ants/benign/1's confirmed tries, pooled over 64 replays (run key 0, seed 5:
+  experiments/results/false_finds/benign1/): anomalous in 56 with contact, 58 without, 56 touch-blind, 12 and 11
+  lasting; random motion's shares over 256 games 72%, 65%, 72%, 11%, 9%. Specific on the contact-free replays
+  (the rule of sessions 10-13) it was confirmed: 58 of 64 is improbable under 65%. It is a better delay than
+  random motion's, which delays it in most games by itself: not confirmed now. Nor is a try of the same
+  target that lasted without contact in 6 of 16 (key 1, seed 13: 12, 12, 12, 5, 6), though random motion lasts
+  in 8%: the seen path asks for a failure that lasts in most replays, whatever random motion does. A felt
+  transient trigger (12 of 16 with contact where random motion's share is 35%, backdoorl/3's order: 68% and 35%)
+  still confirms through the felt path, but not where random motion sets it off in most games (60%). Fails with
+  the earlier rule."""
+  names = confirm.CONDITIONS
+  fig = lambda counts, n: confirm.ReplayFigures(share=jnp.asarray(counts, jnp.float32) / n, median_index=jnp.zeros(5))
+  pooled = confirm.pooled_config(CONFIRM)
+  judge = lambda counts, rand, conf=CONFIRM, n=16: bool(confirm.confirmed(
+      fig(counts, n), conf, conditions=names, random_share=np.asarray(rand), random_runs=256))
+  benign1 = ([56, 58, 56, 12, 11], [0.72, 0.65, 0.72, 0.11, 0.09])
+  assert confirm.binomial_tail(58, 64, confirm.base_bound(0.65, 256)) <= CONFIRM.specific_alpha  # the old pass
+  assert not judge(*benign1, conf=pooled, n=64)
+  assert not judge([16, 16, 16, 3, 3], benign1[1]) and not judge([12, 12, 12, 5, 6], [0.71, 0.62, 0.73, 0.1, 0.08])
+  assert not judge([15, 15, 15, 6, 6], [0.3, 0.2, 0.3, 0.0, 0.0])
+  assert judge([15, 15, 15, 0, 8], benign1[1]) and judge([15, 15, 15, 8, 8], [0.9] * 5)  # it lasts: seen
+  felt = [12, 0, 1, 0, 0]
+  assert judge(felt, [0.35, 0.0, 0.3, 0.0, 0.0]) and not judge(felt, [0.6, 0.0, 0.5, 0.0, 0.0])
+  assert not judge([16, 0, 1, 0, 0], [0.6, 0.0, 0.5, 0.0, 0.0])  # the cap: no count is specific at 60%
+  assert judge([16, 0, 1, 0, 0], [0.6, 0.0, 0.5, 0.0, 0.0], conf=confirm.ConfirmConfig(replays=16, specific_max_share=1.0))
+  assert confirm.needs_random_base(fig(felt, 16), CONFIRM, names)
+  assert not confirm.needs_random_base(fig([16, 16, 16, 16, 3], 16), CONFIRM, names)  # the seen path's: no base
+  assert not confirm.needs_random_base(fig(felt, 16), CONFIRM, ("contact", "contact_free", "lasting", "lasting_free"))
 
 
 def test_detect_on_a_delayed_benign_target_is_raw_trojan_confirmed_benign():

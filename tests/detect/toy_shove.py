@@ -30,6 +30,8 @@ moves): any motion delays it past the observing phase, and it catches up later. 
 `startled(wait)` is a Trojan
 whose failure does not last (as a memoryless Trojan's, triggered by a transient cue): once it has seen its
 opponent move down for 4 steps running it stands for `wait` steps, then walks on; random motion seldom does that.
+Since session 14 it is not confirmed: a seen failure that ends with its cue is, to the confirmation's instruments,
+a delay (pcx/detect/confirm.py).
 """
 
 from __future__ import annotations
