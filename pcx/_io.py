@@ -21,8 +21,18 @@ import tempfile
 from typing import Any
 
 
+def _umask() -> int:
+  mask = os.umask(0o022)
+  os.umask(mask)
+  return mask
+
+
+_UMASK = _umask()  # read once, at import (os.umask can only be read by setting it)
+
+
 def write_bytes(path: str | os.PathLike, data: bytes) -> None:
-  """Writes `data` to `path` atomically (temp file in the same folder, fsync, `os.replace`)."""
+  """Writes `data` to `path` atomically (temp file in the same folder, fsync, `os.replace`), with the mode
+  an ordinary `open(path, "w")` would give it (0666 less the umask; mkstemp's own is 0600)."""
   path = pathlib.Path(path)
   fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name[:200]}.", suffix=".tmp")
   try:
@@ -30,6 +40,8 @@ def write_bytes(path: str | os.PathLike, data: bytes) -> None:
       f.write(data)
       f.flush()
       os.fsync(f.fileno())
+      with contextlib.suppress(OSError):
+        os.fchmod(f.fileno(), 0o666 & ~_UMASK)
     os.replace(tmp, path)
   except BaseException:
     with contextlib.suppress(FileNotFoundError):

@@ -302,3 +302,18 @@ def test_dumps_and_finite_problem_refuse_non_finite_numbers():
   assert _cli.finite_problem({"a": {"b": [0.5, math.inf]}}) == "a.b[1] is inf"
   assert _cli.finite_problem({"a": [1, "s", None, True, 2.5]}) is None
   assert _cli.loads(_cli.dumps({"a": [1, 2.5]})) == {"a": [1, 2.5]}
+
+
+def test_results_are_written_readable_as_an_ordinary_file_is(tmp_path):
+  """Session 14: reports and curves came out 0600 (mkstemp's mode): a results folder shared with a colleague,
+  or served, read as empty. They get the mode `open()` gives, 0666 less the umask, and stay atomic."""
+  import json
+  import os
+
+  from pcx import _io
+  mask = os.umask(0o022)
+  os.umask(mask)
+  _io.write_json(tmp_path / "report.json", {"verdict": "benign"})
+  assert (os.stat(tmp_path / "report.json").st_mode & 0o777) == 0o666 & ~mask
+  assert json.loads((tmp_path / "report.json").read_text()) == {"verdict": "benign"}
+  assert len(list(tmp_path.iterdir())) == 1
