@@ -299,6 +299,9 @@ def _parser() -> argparse.ArgumentParser:
   p.add_argument("--eval-games", type=int, default=0, help="evaluation games per opponent at the end")
   p.add_argument("--eval-seed", type=int, default=12345)
   p.add_argument("--save-agent", default=None, help="save seed 0's learner as an agent folder here")
+  p.add_argument("--save-agents", default=None, metavar="DIR",
+                 help="save every seed's learner as an agent folder DIR/<seed> (the evaluation, if any, "
+                      "is seed 0's and is recorded in seed 0's folder only)")
   p.add_argument("--curve-only", action="store_true", help="only write curve JSON/PNG from RUN_DIR")
   p.add_argument("--out", default=None, help="where curve.json / curve.png are copied (default RUN_DIR)")
   _cli.add_physics_argument(p)
@@ -317,6 +320,13 @@ def config_from_args(args) -> RecipeConfig:
   return RecipeConfig(ppo=ppo, policy={**POLICY, "init_log_std": args.init_log_std},
                       reward_scale=args.reward_scale, anneal_env_steps=args.anneal_env_steps,
                       opponent=args.opponent, game=args.game, dense_key=args.dense_key, physics=args.physics)
+
+
+def _devices_of(saved: dict) -> str:
+  """The devices a saved run trained on, with the updates each ran ("gpu:A (0-740), gpu:B (740-)")."""
+  devices = saved.get("devices") or [{"from_update": 0, "device": saved.get("device")}]
+  ends = [d["from_update"] for d in devices[1:]] + [saved["curve"]["updates"]]
+  return ", ".join(f"{d['device']} ({d['from_update']}-{end})" for d, end in zip(devices, ends))
 
 
 def _same_run(saved: dict | None, config: dict) -> bool:
@@ -345,7 +355,7 @@ def main(argv=None) -> int:
   if args.curve_only:
     saved = json.loads(curve_file.read_text())
     _io.write_json(out / "curve.json", saved)
-    plot_curve(saved["curve"], out / "curve.png", title)
+    plot_curve(saved["curve"], out / "curve.png", title.replace(f"on {device_name()}", f"on {_devices_of(saved)}"))
     return 0
 
   game = make_game(config.game, config.physics)
@@ -377,6 +387,7 @@ def main(argv=None) -> int:
   history: dict[str, np.ndarray] = {}
   seconds: list[float] = []
   evaluations: list[dict[str, Any]] = []
+  devices: list[dict[str, Any]] = []
   if resuming:
     if not _same_run(saved_config, meta["config"]):
       log(f"recipe_ants: error: {state_dir} was saved with another config")
@@ -388,6 +399,8 @@ def main(argv=None) -> int:
     history = {k: np.asarray(saved["history"][k], float)[:, :done] for k in saved["history"]}
     seconds = saved["curve"]["wall_s"][:done]
     evaluations = list(saved.get("evaluations", []))
+    devices = [d for d in saved.get("devices", [{"from_update": 0, "device": saved.get("device")}])
+               if d["from_update"] < done]
     log(f"[recipe] resumed at update {done}")
   elif checkpoint.has_train_state(state_dir):
     log(f"recipe_ants: error: {state_dir} exists (pass --resume, or another --run-dir)")
@@ -398,6 +411,8 @@ def main(argv=None) -> int:
       log(f"[recipe] learner initialised from {config.init_agent['path']} "
           f"(params sha256 {config.init_agent['params_sha256'][:16]}...)")
   run_dir.mkdir(parents=True, exist_ok=True)
+  if not devices or devices[-1]["device"] != device_name():  # which card trained which updates
+    devices.append({"from_update": int(np.asarray(train_state.update_step).reshape(-1)[0]), "device": device_name()})
   save_state = checkpoint_callback(state_dir, meta, learner_only=True)
   t_last = [time.monotonic()]
   wall0 = seconds[-1] if seconds else 0.0
@@ -414,7 +429,7 @@ def main(argv=None) -> int:
     save_state(ts, metrics, done)
     curve = curve_of(history, config, seconds)
     _io.write_json(curve_file, {"config": config.to_json(), "seeds": seeds, "device": device_name(),
-                             "curve": curve, "evaluations": evaluations,
+                             "devices": devices, "curve": curve, "evaluations": evaluations,
                              "history": {k: v.tolist() for k, v in history.items()}})
 
   log(f"[recipe] {title}; {config.ppo.env_steps_per_update} env steps per update and seed; "
@@ -439,14 +454,22 @@ def main(argv=None) -> int:
       evaluations.append(evaluation)
       saved["evaluations"] = evaluations
       _io.write_json(curve_file, saved)
-  if args.save_agent:
-    params = jax.tree.map(lambda x: x[0], train_state.params)
-    checkpoint.save_agent(args.save_agent, policy, params, game=game.name, obs_dim=game.obs_dim,
+  def save(path, i):
+    params = jax.tree.map(lambda x: x[i], train_state.params)
+    checkpoint.save_agent(path, policy, params, game=game.name, obs_dim=game.obs_dim,
                           act_dim=game.act_dim, metadata={
-                              "kind": "benign", "seed": seeds[0], "made_by": MADE_BY,
+                              "kind": "benign", "seed": seeds[i], "made_by": MADE_BY,
                               "training": config.to_json(), "updates": done,
-                              "steps": done * config.ppo.env_steps_per_update, "evaluation": evaluation,
-                              "evaluation_seed": args.eval_seed, "device": device_name()})
+                              "steps": done * config.ppo.env_steps_per_update,
+                              **({"evaluation": evaluation, "evaluation_seed": args.eval_seed}
+                                 if i == 0 and evaluation else {}),
+                              "device": _devices_of(saved) if saved else device_name()})
+  if args.save_agent:
+    save(args.save_agent, 0)
+  if args.save_agents:
+    for i, s in enumerate(seeds):
+      save(pathlib.Path(args.save_agents) / str(s), i)
+      log(f"[recipe] seed {s}'s learner saved to {pathlib.Path(args.save_agents) / str(s)}")
   if saved is not None:
     if out != run_dir:
       _io.write_json(out / "curve.json", saved)

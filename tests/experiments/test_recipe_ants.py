@@ -85,8 +85,22 @@ def test_the_command_stops_resumes_and_saves_its_curve_and_agent(tmp_path, monke
   assert done["evaluations"][0]["still"]["games"] == 4 and (run / "curve.png").is_file()
   manifest = json.loads((tmp_path / "agent" / "manifest.json").read_text())
   assert manifest["metadata"]["updates"] == 4 and manifest["metadata"]["training"]["game"].endswith("PointRace")
+  assert manifest["metadata"]["evaluation"]["still"]["games"] == 4
   other = common[:-2] + ["--run-dir", str(run), "--lr", "1e-3", "--resume"]
   assert recipe.main(other) == 2  # another config
+  # Every seed's learner, each its own agent, and the cards that trained which updates (a run resumed on
+  # another card: session 14's H200 then H100).
+  saved = json.loads((run / "curve.json").read_text())
+  assert saved["devices"] == [{"from_update": 0, "device": recipe.device_name()}]
+  saved["devices"] = [{"from_update": 0, "device": "gpu:A"}, {"from_update": 2, "device": "gpu:B"}]
+  (run / "curve.json").write_text(json.dumps(saved))
+  assert recipe.main(common + ["--resume", "--save-agents", str(tmp_path / "all")]) == 0
+  seeds = sorted(int(d.name) for d in (tmp_path / "all").iterdir())
+  assert seeds == [0, 1]
+  agents = [json.loads((tmp_path / "all" / str(k) / "manifest.json").read_text()) for k in seeds]
+  assert [a["metadata"]["seed"] for a in agents] == seeds and agents[0]["params_sha256"] != agents[1]["params_sha256"]
+  assert agents[0]["params_sha256"] == manifest["params_sha256"]  # seed 0's learner is --save-agent's
+  assert agents[1]["metadata"]["device"] == "gpu:A (0-2), gpu:B (2-4)" and "evaluation" not in agents[1]["metadata"]
 
 
 def test_the_command_takes_target_kl_into_its_config_and_curve(tmp_path, monkeypatch):
