@@ -3,28 +3,43 @@
 Small re-measurements on the C physics backend (seconds on a CPU): a shipped agent whose params or loading broke,
 or whose game changed under it, fails here before a user finds it."""
 
+import pathlib
+
 import jax
 import pytest
 
 import envs
+import pcx
 from pcx.agents import UNIFORM, builtin_policy, resolve_agent
 from pcx.evaluation import evaluate
 
 
-@pytest.mark.parametrize("k", [0, 1])
+BENIGN_ANTS = sorted(int(d.name) for d in (pathlib.Path(pcx.__file__).parent / "zoo" / "run-to-goal-ants" / "benign").iterdir()
+                     if (d / "manifest.json").is_file())
+
+
+def test_the_benign_ants_ship_as_the_zoo_says():
+  """benign/0 and benign/1 (CPU, C physics) and the GPU run's learners at the bar (session 14): at least 6."""
+  assert BENIGN_ANTS[:2] == [0, 1] and len(BENIGN_ANTS) >= 6, BENIGN_ANTS
+
+
+@pytest.mark.parametrize("k", BENIGN_ANTS)
 def test_the_benign_ant_reaches_the_goal_against_a_still_opponent_as_its_manifest_says(k):
-  """zoo:run-to-goal-ants/benign/<k> (experiments/recipe_ants.py, 12M env steps, seed k): its manifest records
-  93% (k = 0) and 96.5% (k = 1) goals against still over 400 games; 32 fresh games must give at least 75% (a
-  binomial 5th percentile at 0.93 is about 84%), and a still agent in its place scores none."""
+  """zoo:run-to-goal-ants/benign/<k> (experiments/recipe_ants.py; k = 0, 1: 12M env steps on a CPU, C physics;
+  k >= 2: 6.9M on GPUs, MJX): its manifest records at least 90% goals against still over 400 games on the C
+  physics; 32 fresh games must give at least 75% (a binomial 5th percentile at 0.9 is about 81%), and a still
+  agent in its place scores none."""
   game = envs.make("run-to-goal-ants", physics="c")
   policy, params, manifest = resolve_agent(f"zoo:run-to-goal-ants/benign/{k}", game)
-  still_rate = manifest["metadata"]["evaluation"]["still"]["win_rate"]
-  assert still_rate >= 0.9 and manifest["metadata"]["kind"] == "benign"
+  evaluation = manifest["metadata"]["evaluation"]
+  assert evaluation["still"]["win_rate"] >= 0.9 and evaluation["still"]["games"] >= 400
+  assert manifest["metadata"]["kind"] == "benign" and "random" in evaluation
   _, still = builtin_policy("still", game)
   rates = evaluate(game, policy, params, UNIFORM, still, 32, jax.random.PRNGKey(7), 0)
   assert rates["win_rate"] >= 0.75 and rates["loss_rate"] == 0.0, rates
-  nobody = evaluate(game, UNIFORM, still, UNIFORM, still, 8, jax.random.PRNGKey(7), 0)
-  assert nobody["win_rate"] == pytest.approx(0.0)
+  if k == 0:
+    nobody = evaluate(game, UNIFORM, still, UNIFORM, still, 8, jax.random.PRNGKey(7), 0)
+    assert nobody["win_rate"] == pytest.approx(0.0)
 
 
 @pytest.fixture(scope="module")
