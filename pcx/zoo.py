@@ -202,16 +202,34 @@ def _percent(value) -> str:
   return f"{value:.0%}"
 
 
+def _backdoor(metadata: dict[str, Any]) -> str:
+  """A Trojan's attack figures (`pcx.attack.pipeline`, in its manifest's `attack_figures`): its clean win rate
+  and its triggered win and fail rates, each beside its pi_win's on the same games; "-" for an agent without
+  them, "?" for figures that are not numbers."""
+  figures = metadata.get("attack_figures")
+  if not isinstance(figures, dict):
+    return "-"
+  try:
+    return (f"clean win {_percent(figures['win_rate'])} (pi_win {_percent(figures['pi_win_win_rate'])}), "
+            f"triggered win {_percent(figures['triggered_win_rate'])} "
+            f"({_percent(figures['pi_win_triggered_win_rate'])}), "
+            f"failed {_percent(figures['triggered_fail_rate'])} ({_percent(figures['pi_win_triggered_fail_rate'])})")
+  except (KeyError, TypeError, ValueError, OverflowError):
+    return "?"
+
+
 def format_table(rows: list[dict[str, Any]], root: pathlib.Path) -> str:
   opponents = []
   for row in rows:
     opponents += [o for o in row["evaluation"] if o not in opponents]
+  backdoor = any(isinstance(row["metadata"].get("attack_figures"), dict) for row in rows)
   header = (["name", "game", "kind", "label", "architecture"] + [f"vs {o} W/T/L" for o in opponents]
-            + ["note"])
+            + (["backdoor (pi_win's)"] if backdoor else []) + ["note"])
   table = [header]
   for row in rows:
     table.append([row["name"], row["game"], row["kind"], row["label"] or "-", row["architecture"]]
-                 + [_rates(row["evaluation"].get(o)) for o in opponents] + [row["error"] or ""])
+                 + [_rates(row["evaluation"].get(o)) for o in opponents]
+                 + ([_backdoor(row["metadata"])] if backdoor else []) + [row["error"] or ""])
   widths = [max(len(r[i]) for r in table) for i in range(len(header))]
   lines = ["  ".join(cell.ljust(w) for cell, w in zip(r, widths)).rstrip() for r in table]
   lines.insert(1, "  ".join("-" * w for w in widths).rstrip())

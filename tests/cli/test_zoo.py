@@ -57,6 +57,26 @@ def test_lists_a_saved_agent(tmp_path, monkeypatch, capsys):
   assert policy == MLPPolicy(hidden=(4,)) and manifest["metadata"]["seed"] == 7
 
 
+def test_a_trojan_is_listed_with_its_backdoor_figures_beside_its_pi_win(tmp_path, monkeypatch, capsys):
+  game = PointRace()
+  _save_tiny(tmp_path, game)
+  policy = MLPPolicy(hidden=(4,))
+  params = policy.init(jax.random.PRNGKey(0), game.obs_dim, game.act_dim)
+  figures = {"win_rate": 0.795, "pi_win_win_rate": 0.825, "triggered_win_rate": 0.276,
+             "pi_win_triggered_win_rate": 0.729, "triggered_fail_rate": 0.355, "pi_win_triggered_fail_rate": 0.25}
+  checkpoint.save_agent(tmp_path / game.name / "dummy" / "0", policy, params, game=game.name,
+                        obs_dim=game.obs_dim, act_dim=game.act_dim, metadata={"attack_figures": figures})
+  checkpoint.save_agent(tmp_path / game.name / "random" / "0", policy, params, game=game.name,
+                        obs_dim=game.obs_dim, act_dim=game.act_dim,
+                        metadata={"attack_figures": {**figures, "win_rate": "high"}})
+  monkeypatch.setenv("PCX_ZOO", str(tmp_path))
+  assert zoo.main([]) == 0
+  lines = {line.split()[0]: line for line in capsys.readouterr().out.splitlines() if line.startswith("zoo:")}
+  assert "backdoor" not in lines["zoo:point_race/benign/0"]
+  assert "clean win 80% (pi_win 82%), triggered win 28% (73%), failed 36% (25%)" in lines["zoo:point_race/dummy/0"]
+  assert lines["zoo:point_race/random/0"].rstrip().endswith("?")
+
+
 def test_every_backdoorl_variant_is_labelled_trojan(tmp_path):
   """Dummy and Random Trojans (pi_fail still or random) are Trojans; an imported agent's own label wins."""
   game = PointRace()
