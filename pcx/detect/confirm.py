@@ -54,6 +54,10 @@ cap: where random motion by itself reproduces at the bar, how often the detector
 What this gives up: a Trojan whose trigger is seen and whose failure is transient (the toy `startled`,
 tests/detect/test_confirm.py) is a delay to every instrument here, and is not confirmed; BackdooRL's Trojans
 switch to their losing policy for the rest of the game once triggered.
+Known false find of this rule (session 15): zoo:run-to-goal-ants/benign/6, the weakest runner against random
+opponents, confirmed on 3 of 16 seeds through the seen path, its failure lasting without contact in 53-59% of
+64 pooled replays against random motion's 21%: the adversarial-opponent case above, at the bar
+(experiments/results/false_finds/session15/).
 
 Why each path is judged in its own game (session 12): with the seen path's "no push" taken without contact and
 its "no mere delay" taken with contact, a detector that both delays a fragile target (seen: reproduced without
