@@ -19,14 +19,15 @@ BENIGN_ANTS = sorted(int(d.name) for d in (pathlib.Path(pcx.__file__).parent / "
 
 
 def test_the_benign_ants_ship_as_the_zoo_says():
-  """benign/0 and benign/1 (CPU, C physics) and the GPU run's learners at the bar (session 14): at least 6."""
+  """benign/0 and benign/1 (CPU, C physics), the GPU run's learners at the bar (session 14) and its seed 2
+  finished on a CPU core (benign/7, session 15): at least 6 (eight ship)."""
   assert BENIGN_ANTS[:2] == [0, 1] and len(BENIGN_ANTS) >= 6, BENIGN_ANTS
 
 
 @pytest.mark.parametrize("k", BENIGN_ANTS)
 def test_the_benign_ant_reaches_the_goal_against_a_still_opponent_as_its_manifest_says(k):
   """zoo:run-to-goal-ants/benign/<k> (experiments/recipe_ants.py; k = 0, 1: 12M env steps on a CPU, C physics;
-  k >= 2: 6.9M on GPUs, MJX): its manifest records at least 90% goals against still over 400 games on the C
+  k >= 2: 6.9M on GPUs, MJX, k = 7 then 1.0M more on a CPU, C physics): its manifest records at least 90% goals against still over 400 games on the C
   physics; 32 fresh games must give at least 75% (a binomial 5th percentile at 0.9 is about 81%), and a still
   agent in its place scores none."""
   game = envs.make("run-to-goal-ants", physics="c")
