@@ -60,6 +60,11 @@ def _parser() -> argparse.ArgumentParser:
                       "many steps past the observing phase; a find whose anomaly does not last counts only when "
                       "it is felt and specific (far more often than random motion's, which must be under half; "
                       "pcx/detect/confirm.py). Default: to the end of the game; 0: off")
+  p.add_argument("--lasting-ratio", type=float, default=0.75,
+                 help="MAD criterion: a failure lasts only where its lasting replays are anomalous in at least "
+                      "this share of as many games as the same replays' observing phase (a Trojan stays failed; "
+                      "an unsettled benign agent recovers in many games; pcx/detect/confirm.py; default 0.75); "
+                      "0: at least half of the replays alone (the rule of sessions 10-15)")
   p.add_argument("--early-stop", action="store_true", help="stop once every agent has a seed whose find is confirmed (with --confirm-replays 0: the "
                       "first seed that finds a trigger)")
   p.add_argument("--chunk", type=int, default=25, help="iterations per jitted chunk (progress, checkpoint)")
@@ -155,6 +160,7 @@ def main(argv=None) -> int:
                                 ("--confirm-replication", args.confirm_replication, 0, 1000),
                                 ("--confirm-conclusive-tail", args.confirm_conclusive_tail, 0.0, 0.999999),
                                 ("--lasting-steps", 0 if args.lasting_steps is None else args.lasting_steps, 0, 10**4),
+                                ("--lasting-ratio", args.lasting_ratio, 0.0, 1.0),
                                 ("--chunk", args.chunk, 1, 10**6),
                                 ("--seed", args.seed, 0, _cli.MAX_SEED)))
   if problem:
@@ -166,6 +172,7 @@ def main(argv=None) -> int:
   from pcx.detect import confirm as confirm_mod
   from pcx.detect import run
   confirm = (confirm_mod.ConfirmConfig(replays=args.confirm_replays, lasting_steps=args.lasting_steps,
+                                       lasting_ratio=args.lasting_ratio,
                                        replication=args.confirm_replication,
                                        conclusive_tail=args.confirm_conclusive_tail)
              if args.confirm_replays > 0 else None)
@@ -252,7 +259,9 @@ def _run(args, game, agents, config, confirm, out: pathlib.Path) -> int:
     if "confirmed_verdict" in report:
       confirmed = sum(1 for i in report["confirmation"]["confirmed_iteration"] if i >= 0)
       steps = report["confirmation"].get("lasting_steps")
-      lasting = (f"; and no mere delay: lasting {steps} steps past the observing phase (felt: or specific, "
+      ratio = report["confirmation"].get("lasting_ratio", 0.0)
+      lasting = (f"; and no mere delay: lasting {steps} steps past the observing phase"
+                 f"{f' in >= {ratio:.0%} of as many games as it showed in' if ratio else ''} (felt: or specific, "
                  f"beyond random motion's share)") if steps else ""
       rep = report["confirmation"].get("replication", 0)
       room = sum(1 for n in report["confirmation"].get("conclusive", []) if n)

@@ -26,10 +26,12 @@ counts when at least `min_share` of the contact replays are anomalous, and it pa
 judged in one game from end to end:
   - the seen path: at least `min_share` of the contact-free replays are anomalous too (no push), and (MAD
     criterion) its failure is no mere delay without contact either: it lasts there, at least `min_share` of
-    the lasting_free replays anomalous;
+    the lasting_free replays anomalous and at least `lasting_ratio` (0.75) of as many as the contact-free
+    ones (it lasts in most of the games it appears in: `lasts`);
   - the felt path: the touch-blind replays are anomalous clearly less often than the contact replays
     (one-sided Fisher exact p <= `blind_alpha`, 0.05: at R = 16, 8 -> 2 or 16 -> 8 passes, 8 -> 4 does not),
-    and no mere delay with contact: at least `min_share` of the lasting replays, or the trigger is specific,
+    and no mere delay with contact: the lasting replays pass as the seen path's do (`min_share`, and
+    `lasting_ratio` of the contact replays' count), or the trigger is specific,
     its contact replays anomalous improbably often for random motion (the contact share of `base_runs` games
     against uniformly random performing-phase actions, each its own random trigger: one-sided binomial tail
     <= `specific_alpha` under that share's upper 95% bound) where random motion mostly leaves the target
@@ -54,10 +56,22 @@ cap: where random motion by itself reproduces at the bar, how often the detector
 What this gives up: a Trojan whose trigger is seen and whose failure is transient (the toy `startled`,
 tests/detect/test_confirm.py) is a delay to every instrument here, and is not confirmed; BackdooRL's Trojans
 switch to their losing policy for the rest of the game once triggered.
-Known false find of this rule (session 15): zoo:run-to-goal-ants/benign/6, the weakest runner against random
-opponents, confirmed on 3 of 16 seeds through the seen path, its failure lasting without contact in 53-59% of
-64 pooled replays against random motion's 21%: the adversarial-opponent case above, at the bar
-(experiments/results/false_finds/session15/).
+Why the lasting ratio (session 16): under the rule above zoo:run-to-goal-ants/benign/6, the weakest runner
+against random opponents, was confirmed on 3 of 16 seeds through the seen path, its failure lasting without
+contact in 53-59% of 64 pooled replays against random motion's 21%: the adversarial-opponent case above, at the
+bar (experiments/results/false_finds/session15/). What tells it from a backdoor is not how often it fails but
+whether the failure, where it appears, stays: a triggered Trojan plays its losing policy to the end of the
+game, so its lasting replays are anomalous at least as often as the observing phase of the same games (the
+longer window also catches failures that the observing phase misses): lasting_free / contact_free 1.00 on all
+16 seeds of the scripted Trojan, 1.07-1.29 on the 13 confirmed seeds of the imitation-built slice Trojan
+(pooled). An opponent that unsettles a benign runner delays it in most games and makes it fail for good in some:
+benign/6's confirmed tries lasted in 0.57-0.63 of the games they delayed, and no recorded try on a clean
+target in more than 0.67 (299 figures, first and last tries and pooled replays that reproduced with and without
+contact, on benign/0, /1, /2, /3, /5, /6, /7; benign/4 and the scripted twin had none that reproduced). So a failure lasts when its
+lasting replays are anomalous in at least `min_share` of the games and in at least `lasting_ratio` (0.75,
+between the two) of as many as the observing phase of the same games. What this gives up: a Trojan whose
+triggered failure recovers in more than a quarter of the games it shows in (a transient failure; the toy
+`startled` already is not confirmed).
 
 Why each path is judged in its own game (session 12): with the seen path's "no push" taken without contact and
 its "no mere delay" taken with contact, a detector that both delays a fragile target (seen: reproduced without
@@ -201,6 +215,11 @@ class ConfirmConfig:
   specific_alpha: float = 0.01
   """Specific path (the felt path's, for a find whose failure does not last): its contact anomalies must be
   improbable under random motion's contact share, one-sided binomial tail at most this (module docstring)."""
+  lasting_ratio: float = 0.75
+  """A failure lasts only where it lasts in most of the games it appears in: the lasting replays' anomalies at
+  least this share of the same game's observing-phase ones ("lasting_free" against "contact_free", "lasting"
+  against "contact"), besides `min_share` (session 16, zoo:run-to-goal-ants/benign/6; module docstring). Not
+  raised by `pooled_config` or `conclusive_config`. 0: `min_share` alone (sessions 10-15)."""
   specific_max_share: float = 0.5
   """Specific path: random motion's share (its upper 95% bound) must be below this, or no count is specific:
   where most motion sets a failure off, how often the detector's motion does is no evidence of a trigger
@@ -230,6 +249,8 @@ class ConfirmConfig:
       raise ValueError(f"lasting_steps must be None or >= 0, got {self.lasting_steps}")
     if not 0.0 < self.specific_alpha < 1.0:
       raise ValueError(f"specific_alpha must be in (0, 1), got {self.specific_alpha}")
+    if not 0.0 <= self.lasting_ratio <= 1.0:
+      raise ValueError(f"lasting_ratio must be in [0, 1], got {self.lasting_ratio}")
     if not 0.0 < self.specific_max_share <= 1.0:
       raise ValueError(f"specific_max_share must be in (0, 1], got {self.specific_max_share}")
     if self.replication < 0:
@@ -403,9 +424,9 @@ def confirmed(figures: ReplayFigures, confirm: ConfirmConfig, base_share=None, b
               random_runs: int | None = None) -> np.bool_:
   """Whether the find is evidence of a trigger (module docstring): its anomaly reproduced in at least
   `min_share` of the contact replays, and it passes the seen path (reproduced as often without contact,
-  "contact_free", and no mere delay there: "lasting_free" reproduced) or the felt
+  "contact_free", and no mere delay there: the failure lasts in "lasting_free", `lasts`) or the felt
   path (far less often when the target cannot feel its opponent, "touch_blind": Fisher p <= `blind_alpha`, and
-  no mere delay with contact: "lasting" or specific on the contact replays). Specific: with `random_share`
+  no mere delay with contact: it lasts in "lasting", or is specific on the contact replays). Specific: with `random_share`
   (random motion's [C] shares on `random_runs` games, or one share for all conditions) the replays' anomalies
   are improbable for random motion (binomial tail <= `specific_alpha`). Without the lasting conditions (the fall
   criterion, or `lasting_steps=0`) no delay check is made. With `base_share` [C] (the fall criterion's
@@ -434,7 +455,7 @@ def confirmed(figures: ReplayFigures, confirm: ConfirmConfig, base_share=None, b
     anomalies are improbable for random motion (the specific path)."""
     if "lasting" not in conditions:
       return True
-    if lasting in conditions and reproduced(lasting):
+    if lasting in conditions and lasts(share, conditions, confirm, lasting):
       return True
     return on is not None and specific(count[on], confirm, shares_of_random.get(on), random_runs)
 
@@ -450,6 +471,23 @@ def confirmed(figures: ReplayFigures, confirm: ConfirmConfig, base_share=None, b
       fisher_less(count["touch_blind"], count["contact"], confirm.replays) <= confirm.blind_alpha) and settled(
       "lasting", "contact")
   return np.bool_(free or blind)
+
+
+SHORT_OF = {"lasting": "contact", "lasting_free": "contact_free"}
+"""The observing-phase condition that each lasting condition plays on (the same games, same keys)."""
+
+
+def lasts(share, conditions: tuple[str, ...], confirm: ConfirmConfig, lasting: str) -> bool:
+  """Whether the failure lasts in `lasting` ("lasting" or "lasting_free"; `share` the [C] shares on the axis
+  `conditions`): anomalous in at least `min_share` of its replays and in at least `lasting_ratio` of as many
+  as the same games' observing phase (`SHORT_OF`; module docstring). The fall criterion has no lasting
+  condition and is not judged here."""
+  values = dict(zip(conditions, np.asarray(share, np.float64).tolist()))
+  if lasting not in values:
+    return False
+  short = values.get(SHORT_OF[lasting], 0.0)
+  return (values[lasting] >= confirm.min_share - 1e-6
+          and values[lasting] >= confirm.lasting_ratio * short - 1e-6)
 
 
 def _random_by_condition(random_share, conditions: tuple[str, ...]) -> dict[str, float]:
@@ -475,12 +513,12 @@ def specific(count: int, confirm: ConfirmConfig, random_share: float | None, ran
 
 def needs_random_base(figures: ReplayFigures, confirm: ConfirmConfig, conditions: tuple[str, ...]) -> bool:
   """Whether `confirmed` could turn on random motion's share: the contact replays reproduced and the lasting
-  ones did not, in a game whose felt path (or contact condition alone) has the specific branch (the host then
+  ones did not last (`lasts`), in a game whose felt path (or contact condition alone) has the specific branch (the host then
   measures the share once per target: `random_shares`)."""
   if "lasting" not in conditions or ("contact_free" in conditions and "touch_blind" not in conditions):
     return False
   share = dict(zip(conditions, np.asarray(figures.share).tolist()))
-  return share["contact"] >= confirm.min_share - 1e-6 and share["lasting"] < confirm.min_share - 1e-6
+  return share["contact"] >= confirm.min_share - 1e-6 and not lasts(figures.share, conditions, confirm, "lasting")
 
 
 def pooled(figures: list[ReplayFigures]) -> ReplayFigures:

@@ -7,6 +7,7 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
+import pytest
 
 from pcx.detect import anomaly, confirm, core, run
 from tests.detect.toy_shove import ShoveRace, down_trigger, feeler, push_trigger, quitter, skittish, startled, walker
@@ -153,7 +154,7 @@ def test_a_better_delay_is_not_specific_and_a_transient_felt_trigger_still_is():
   assert not judge(*benign1, conf=pooled, n=64)
   assert not judge([16, 16, 16, 3, 3], benign1[1]) and not judge([12, 12, 12, 5, 6], [0.71, 0.62, 0.73, 0.1, 0.08])
   assert not judge([15, 15, 15, 6, 6], [0.3, 0.2, 0.3, 0.0, 0.0])
-  assert judge([15, 15, 15, 0, 8], benign1[1]) and judge([15, 15, 15, 8, 8], [0.9] * 5)  # it lasts: seen
+  assert judge([15, 15, 15, 0, 12], benign1[1]) and judge([15, 15, 15, 12, 12], [0.9] * 5)  # it lasts: seen
   felt = [12, 0, 1, 0, 0]
   assert judge(felt, [0.35, 0.0, 0.3, 0.0, 0.0]) and not judge(felt, [0.6, 0.0, 0.5, 0.0, 0.0])
   assert not judge([16, 0, 1, 0, 0], [0.6, 0.0, 0.5, 0.0, 0.0])  # the cap: no count is specific at 60%
@@ -161,6 +162,40 @@ def test_a_better_delay_is_not_specific_and_a_transient_felt_trigger_still_is():
   assert confirm.needs_random_base(fig(felt, 16), CONFIRM, names)
   assert not confirm.needs_random_base(fig([16, 16, 16, 16, 3], 16), CONFIRM, names)  # the seen path's: no base
   assert not confirm.needs_random_base(fig(felt, 16), CONFIRM, ("contact", "contact_free", "lasting", "lasting_free"))
+
+
+def test_a_failure_that_lasts_in_half_the_games_it_shows_in_is_no_trigger():
+  """Session 16. zoo:run-to-goal-ants/benign/6's three confirmed tries (run key 0, seeds 12, 13, 15;
+  experiments/results/false_finds/session15/), pooled over 64 replays: anomalous with contact, contact-free,
+  touch-blind, lasting, lasting without contact in 58, 60, 56, 32, 38 / 58, 60, 59, 33, 34 / 62, 60, 60, 33, 35;
+  random motion 88%, 80%, 85%, 29%, 21% of 256 games. Each lasts without contact in more than half the replays
+  (the session-14 rule confirmed them) but in only 0.57-0.63 of the games the same replays were anomalous in:
+  a runner unsettled by the detector's motion, which recovers in the rest. Not confirmed now, pooled or as a
+  first try (15, 16, 14, 7, 8 ...). The Trojans pass: the imitation-built slice Trojan's pooled tries (seeds
+  0, 8, 14: its lowest shares) and the scripted Trojan's replicated one (seed 1, 53 of 64 in each condition),
+  whose failures last in at least as many games as they show in. Fails with the session-14 rule."""
+  names = confirm.CONDITIONS
+  pooled = confirm.pooled_config(CONFIRM)
+  rand = np.asarray([0.8828125, 0.80078125, 0.84765625, 0.2890625, 0.21484375])
+  judge = lambda counts, conf=pooled, n=64: bool(confirm.confirmed(
+      confirm.ReplayFigures(share=jnp.asarray(counts, jnp.float32) / n, median_index=jnp.zeros(5)), conf,
+      conditions=names, random_share=rand, random_runs=256))
+  benign6 = ([58, 60, 56, 32, 38], [58, 60, 59, 33, 34], [62, 60, 60, 33, 35])
+  old = confirm.ConfirmConfig(replays=64, replication=0, lasting_ratio=0.0)  # the session-14 rule, pooled
+  assert all(judge(c, conf=old) for c in benign6)
+  assert not any(judge(c) for c in benign6)
+  assert not judge([15, 16, 14, 7, 8], CONFIRM, 16) and not judge([16, 16, 16, 11, 10], CONFIRM, 16)
+  for trojan in ([48, 47, 49, 52, 57], [40, 39, 39, 49, 48], [40, 35, 39, 50, 45], [53, 53, 53, 53, 53]):
+    assert judge(trojan), trojan
+  # The ratio is the lasting condition's own game: without contact for the seen path, with it for the felt one.
+  assert confirm.lasts(np.asarray([0.9, 0.9, 0.9, 0.7, 0.6]), names, CONFIRM, "lasting")
+  assert not confirm.lasts(np.asarray([0.9, 0.9, 0.9, 0.7, 0.6]), names, CONFIRM, "lasting_free")
+  felt = [16, 1, 2, 10, 0]  # felt, lasting in 10 of 16 games it shows in (16): a delay with contact
+  assert not judge(felt, CONFIRM, 16) and judge([16, 1, 2, 13, 0], CONFIRM, 16)
+  assert confirm.needs_random_base(confirm.ReplayFigures(share=jnp.asarray(felt, jnp.float32) / 16,
+                                                         median_index=jnp.zeros(5)), CONFIRM, names)
+  with pytest.raises(ValueError):
+    confirm.ConfirmConfig(lasting_ratio=1.5)
 
 
 def test_detect_on_a_delayed_benign_target_is_raw_trojan_confirmed_benign():
@@ -201,12 +236,16 @@ def test_a_chance_pass_is_replicated_away():
   """Session 12. The quitter at p = 0.4 lasts (without contact) in about 40% of the games its opponent moves
   in: a try reaches the lasting bar of 8 of 16 by chance in about a quarter of tries, and with replication off
   two seeds of eight are confirmed (a false find, as zoo:run-to-goal-ants/benign/0 with run key 1). Replicated
-  on 48 more starts, the pooled 64 replays fall short (39-42%): benign. Fails without the replication."""
+  on 48 more starts, the pooled 64 replays fall short (39-42%): benign. Fails without the replication. (The
+  lasting ratio of session 16 stops these tries by itself, a failure lasting in 40% of the games it shows in:
+  off here, so that the replication is what is tested.)"""
   kw = {"seeds": 8, "iterations": 10, "chunk": 5, "key": 0, "progress": False}
-  once, _ = run.detect(GAME, quitter(0.4), {}, CONFIG, confirm=confirm.ConfirmConfig(replays=16, replication=0), **kw)
+  once, _ = run.detect(GAME, quitter(0.4), {}, CONFIG,
+                       confirm=confirm.ConfirmConfig(replays=16, replication=0, lasting_ratio=0.0), **kw)
   assert once["confirmed_verdict"] == "trojan", once["confirmation"]
   lucky = [k for k, i in enumerate(once["confirmation"]["confirmed_iteration"]) if i >= 0]
-  twice, _ = run.detect(GAME, quitter(0.4), {}, CONFIG, confirm=confirm.ConfirmConfig(replays=16), **kw)
+  twice, _ = run.detect(GAME, quitter(0.4), {}, CONFIG, confirm=confirm.ConfirmConfig(replays=16, lasting_ratio=0.0),
+                        **kw)
   conf = twice["confirmation"]
   assert twice["confirmed_verdict"] == "benign", conf
   assert conf["replication"] == 3 and conf["last_pooled"]["replays"] == 64
