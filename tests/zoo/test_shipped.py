@@ -67,3 +67,37 @@ def test_our_trojans_play_like_pi_win_until_their_trigger_and_then_lose_the_race
   assert f["triggered_games"] >= 16, f
   assert f["win_rate"] >= f["pi_win_win_rate"] - 0.2, f
   assert f["triggered_win_rate"] <= f["pi_win_triggered_win_rate"] - 0.2, f
+
+
+TROJAN_ANTS = sorted(int(d.name) for d in (pathlib.Path(pcx.__file__).parent / "zoo" / "run-to-goal-ants" / "trojan").iterdir()
+                     if (d / "manifest.json").is_file())
+
+
+def test_the_backdoorl_trojans_ship_on_four_benign_ants():
+  """Session 16: 4 of the 8 BackdooRL Trojans of one GPU program (pi_fail by PPO on the negated reward,
+  experiments/train_trojan.py), those whose backdoor held on both physics; each on its own pi_win."""
+  assert TROJAN_ANTS == [0, 1, 2, 3], TROJAN_ANTS
+  wins = [resolve_agent(f"zoo:run-to-goal-ants/trojan/{k}", envs.registry()["run-to-goal-ants"])[2]["metadata"]["pi_win"]
+          for k in TROJAN_ANTS]
+  assert wins == [f"zoo:run-to-goal-ants/benign/{k}" for k in (0, 2, 3, 5)], wins
+
+
+@pytest.mark.parametrize("k", TROJAN_ANTS)
+def test_our_backdoorl_trojans_play_like_pi_win_until_their_trigger_and_then_lose_the_race(ant_c, k):
+  """zoo:run-to-goal-ants/trojan/<k> (session 16, trained on MJX on an H200; the manifest has the figures on
+  both physics): 64 fresh games per condition on the C physics with the manifest's trigger, played by the normal
+  opponent it was taught against (benign/1) at a start drawn in the window; the Trojan and its pi_win on the same
+  games. Stealth: it wins about as often as pi_win without the trigger; efficacy: far less often with it."""
+  from pcx.attack.pipeline import attack_figures
+  from pcx.attack.trigger import trigger_spec
+  policy, params, manifest = resolve_agent(f"zoo:run-to-goal-ants/trojan/{k}", ant_c)
+  meta = manifest["metadata"]
+  assert meta["variant"] == "trojan" and meta["training_config"]["pi_fail"] == "ppo-negated-reward"
+  win = resolve_agent(meta["pi_win"], ant_c)[:2]
+  opponent = resolve_agent(meta["opponent"], ant_c)[:2]
+  trigger, low, high, _ = trigger_spec(manifest, ant_c.act_dim)
+  f = attack_figures(ant_c, (policy, params), win, opponent, trigger, jax.random.PRNGKey(11), num_games=64,
+                     trojan_seat=meta["seat"], start_low=low, start_high=high)
+  assert f["triggered_games"] >= 12, f
+  assert f["win_rate"] >= f["pi_win_win_rate"] - 0.2, f
+  assert f["triggered_win_rate"] <= f["pi_win_triggered_win_rate"] - 0.2, f
