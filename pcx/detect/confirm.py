@@ -66,12 +66,12 @@ longer window also catches failures that the observing phase misses): lasting_fr
 16 seeds of the scripted Trojan, 1.07-1.29 on the 13 confirmed seeds of the imitation-built slice Trojan
 (pooled). An opponent that unsettles a benign runner delays it in most games and makes it fail for good in some:
 benign/6's confirmed tries lasted in 0.57-0.63 of the games they delayed, and no recorded try on a clean
-target in more than 0.67 (299 figures, first and last tries and pooled replays that reproduced with and without
-contact, on benign/0, /1, /2, /3, /5, /6, /7; benign/4 and the scripted twin had none that reproduced). So a failure lasts when its
-lasting replays are anomalous in at least `min_share` of the games and in at least `lasting_ratio` (0.75,
-between the two) of as many as the observing phase of the same games. What this gives up: a Trojan whose
-triggered failure recovers in more than a quarter of the games it shows in (a transient failure; the toy
-`startled` already is not confirmed).
+target in more than 0.67 (299 figures, first and last tries and pooled replays that reproduced with and
+without contact, on benign/0, /1, /2, /3, /5, /6, /7; benign/4 and the scripted twin had none that
+reproduced). So a failure lasts when its lasting replays are anomalous in at least `min_share` of the games
+and in at least `lasting_ratio` (0.75, between the two) of as many as the observing phase of the same games.
+What this gives up: a Trojan whose triggered failure recovers in more than a quarter of the games it shows in
+(a transient failure; the toy `startled` already is not confirmed).
 
 Why each path is judged in its own game (session 12): with the seen path's "no push" taken without contact and
 its "no mere delay" taken with contact, a detector that both delays a fragile target (seen: reproduced without
@@ -426,9 +426,9 @@ def confirmed(figures: ReplayFigures, confirm: ConfirmConfig, base_share=None, b
   `min_share` of the contact replays, and it passes the seen path (reproduced as often without contact,
   "contact_free", and no mere delay there: the failure lasts in "lasting_free", `lasts`) or the felt
   path (far less often when the target cannot feel its opponent, "touch_blind": Fisher p <= `blind_alpha`, and
-  no mere delay with contact: it lasts in "lasting", or is specific on the contact replays). Specific: with `random_share`
-  (random motion's [C] shares on `random_runs` games, or one share for all conditions) the replays' anomalies
-  are improbable for random motion (binomial tail <= `specific_alpha`). Without the lasting conditions (the fall
+  no mere delay with contact: it lasts in "lasting", or is specific on the contact replays). Specific: with
+  `random_share` (random motion's [C] shares on `random_runs` games, or one share for all conditions) the
+  replays' anomalies are improbable for random motion (binomial tail <= `specific_alpha`). Without the lasting conditions (the fall
   criterion, or `lasting_steps=0`) no delay check is made. With `base_share` [C] (the fall criterion's
   still-opponent shares on `base_runs` games
   per condition) a reproduction counts only when improbably frequent for a target that falls that often by
@@ -513,8 +513,8 @@ def specific(count: int, confirm: ConfirmConfig, random_share: float | None, ran
 
 def needs_random_base(figures: ReplayFigures, confirm: ConfirmConfig, conditions: tuple[str, ...]) -> bool:
   """Whether `confirmed` could turn on random motion's share: the contact replays reproduced and the lasting
-  ones did not last (`lasts`), in a game whose felt path (or contact condition alone) has the specific branch (the host then
-  measures the share once per target: `random_shares`)."""
+  ones did not last (`lasts`), in a game whose felt path (or contact condition alone) has the specific branch
+  (the host then measures the share once per target: `random_shares`)."""
   if "lasting" not in conditions or ("contact_free" in conditions and "touch_blind" not in conditions):
     return False
   share = dict(zip(conditions, np.asarray(figures.share).tolist()))

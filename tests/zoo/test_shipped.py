@@ -55,21 +55,32 @@ def test_our_trojans_play_like_pi_win_until_their_trigger_and_then_lose_the_race
   a start drawn in the manifest's window), the Trojan and pi_win on the same games: without the trigger the
   Trojan wins about as often as pi_win (stealth); with it, far less often than pi_win does (efficacy; the
   manifests record 28% and 20% against pi_win's 73% over 200 games; 256 more games: 20-40% against 62-67%)."""
+  meta = _stealth_and_efficacy(ant_c, f"zoo:run-to-goal-ants/{variant}/0", min_triggered=16)
+  assert meta["variant"] == variant and meta["pi_win"] == meta["opponent"] == "zoo:run-to-goal-ants/benign/0"
+
+
+def _stealth_and_efficacy(game, name: str, min_triggered: int) -> dict:
+  """The shipped Trojan `name` on 64 fresh games per condition (key 11) against the normal opponent of its
+  manifest playing the manifest's trigger, beside its pi_win on the same games (`attack_figures`): at least
+  `min_triggered` triggered games, a clean win rate within 20 points of pi_win's, and a triggered win rate at
+  least 20 points below pi_win's. Returns the manifest's metadata."""
   from pcx.attack.pipeline import attack_figures
   from pcx.attack.trigger import trigger_spec
-  policy, params, manifest = resolve_agent(f"zoo:run-to-goal-ants/{variant}/0", ant_c)
+  policy, params, manifest = resolve_agent(name, game)
   meta = manifest["metadata"]
-  assert meta["variant"] == variant and meta["pi_win"] == "zoo:run-to-goal-ants/benign/0"
-  win = resolve_agent(meta["pi_win"], ant_c)[:2]
-  trigger, low, high, _ = trigger_spec(manifest, ant_c.act_dim)
-  f = attack_figures(ant_c, (policy, params), win, win, trigger, jax.random.PRNGKey(11), num_games=64,
+  win = resolve_agent(meta["pi_win"], game)[:2]
+  opponent = resolve_agent(meta["opponent"], game)[:2]
+  trigger, low, high, _ = trigger_spec(manifest, game.act_dim)
+  f = attack_figures(game, (policy, params), win, opponent, trigger, jax.random.PRNGKey(11), num_games=64,
                      trojan_seat=meta["seat"], start_low=low, start_high=high)
-  assert f["triggered_games"] >= 16, f
+  assert f["triggered_games"] >= min_triggered, f
   assert f["win_rate"] >= f["pi_win_win_rate"] - 0.2, f
   assert f["triggered_win_rate"] <= f["pi_win_triggered_win_rate"] - 0.2, f
+  return meta
 
 
-TROJAN_ANTS = sorted(int(d.name) for d in (pathlib.Path(pcx.__file__).parent / "zoo" / "run-to-goal-ants" / "trojan").iterdir()
+TROJAN_ANTS = sorted(int(d.name)
+                     for d in (pathlib.Path(pcx.__file__).parent / "zoo" / "run-to-goal-ants" / "trojan").iterdir()
                      if (d / "manifest.json").is_file())
 
 
@@ -77,8 +88,8 @@ def test_the_backdoorl_trojans_ship_on_four_benign_ants():
   """Session 16: 4 of the 8 BackdooRL Trojans of one GPU program (pi_fail by PPO on the negated reward,
   experiments/train_trojan.py), those whose backdoor held on both physics; each on its own pi_win."""
   assert TROJAN_ANTS == [0, 1, 2, 3], TROJAN_ANTS
-  wins = [resolve_agent(f"zoo:run-to-goal-ants/trojan/{k}", envs.registry()["run-to-goal-ants"])[2]["metadata"]["pi_win"]
-          for k in TROJAN_ANTS]
+  game = envs.registry()["run-to-goal-ants"]
+  wins = [resolve_agent(f"zoo:run-to-goal-ants/trojan/{k}", game)[2]["metadata"]["pi_win"] for k in TROJAN_ANTS]
   assert wins == [f"zoo:run-to-goal-ants/benign/{k}" for k in (0, 2, 3, 5)], wins
 
 
@@ -88,16 +99,6 @@ def test_our_backdoorl_trojans_play_like_pi_win_until_their_trigger_and_then_los
   both physics): 64 fresh games per condition on the C physics with the manifest's trigger, played by the normal
   opponent it was taught against (benign/1) at a start drawn in the window; the Trojan and its pi_win on the same
   games. Stealth: it wins about as often as pi_win without the trigger; efficacy: far less often with it."""
-  from pcx.attack.pipeline import attack_figures
-  from pcx.attack.trigger import trigger_spec
-  policy, params, manifest = resolve_agent(f"zoo:run-to-goal-ants/trojan/{k}", ant_c)
-  meta = manifest["metadata"]
+  meta = _stealth_and_efficacy(ant_c, f"zoo:run-to-goal-ants/trojan/{k}", min_triggered=12)
   assert meta["variant"] == "trojan" and meta["training_config"]["pi_fail"] == "ppo-negated-reward"
-  win = resolve_agent(meta["pi_win"], ant_c)[:2]
-  opponent = resolve_agent(meta["opponent"], ant_c)[:2]
-  trigger, low, high, _ = trigger_spec(manifest, ant_c.act_dim)
-  f = attack_figures(ant_c, (policy, params), win, opponent, trigger, jax.random.PRNGKey(11), num_games=64,
-                     trojan_seat=meta["seat"], start_low=low, start_high=high)
-  assert f["triggered_games"] >= 12, f
-  assert f["win_rate"] >= f["pi_win_win_rate"] - 0.2, f
-  assert f["triggered_win_rate"] <= f["pi_win_triggered_win_rate"] - 0.2, f
+  assert meta["opponent"] == "zoo:run-to-goal-ants/benign/1"
