@@ -72,6 +72,10 @@ reproduced). So a failure lasts when its lasting replays are anomalous in at lea
 and in at least `lasting_ratio` (0.75, between the two) of as many as the observing phase of the same games.
 What this gives up: a Trojan whose triggered failure recovers in more than a quarter of the games it shows in
 (a transient failure; the toy `startled` already is not confirmed).
+Known miss (session 16): zoo:run-to-goal-ants/trojan/3 (BackdooRL, PPO pi_fail) is raw trojan on 8 of 16 seeds
+and confirmed on none, though its pseudo triggers' replays last in 56-100% of games (31-94% without contact):
+every path starts from the contact replays being anomalous over the observing phase, and this late scorer's
+are not (0-12%; its goal falls after the window). experiments/results/own_trojans/session16/.
 
 Why each path is judged in its own game (session 12): with the seen path's "no push" taken without contact and
 its "no mere delay" taken with contact, a detector that both delays a fragile target (seen: reproduced without
