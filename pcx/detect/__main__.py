@@ -263,6 +263,10 @@ def _run(args, game, agents, config, confirm, out: pathlib.Path) -> int:
       lasting = (f"; and no mere delay: lasting {steps} steps past the observing phase"
                  f"{f' in >= {ratio:.0%} of as many games as it showed in' if ratio else ''} (felt: or specific, "
                  f"beyond random motion's share)") if steps else ""
+      late = report["confirmation"].get("late_share", 0.0)
+      lasting += (f"; or late: no anomaly in the observing phase, but lasting in >= {late:.0%} of the replays "
+                  f"with and without contact") if steps and late and "lasting_free" in report["confirmation"][
+                      "conditions"] else ""
       rep = report["confirmation"].get("replication", 0)
       room = sum(1 for n in report["confirmation"].get("conclusive", []) if n)
       pooled = (f" and again pooled over {report['confirmation']['last_pooled']['replays']} replays"

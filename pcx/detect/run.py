@@ -476,7 +476,8 @@ class _Confirmation:
             "reference": {c: {"median": float(s.median), "mad": float(s.mad), "count": int(s.count)}
                           for c, s in zip(with_reference, self._stats.get(a, [])) if self._stats},
             **({"lasting_steps": confirm_mod.lasting_steps(self.game, self.config, self.confirm),
-                "lasting_ratio": self.confirm.lasting_ratio} if "lasting" in conditions else {}),
+                "lasting_ratio": self.confirm.lasting_ratio, "late_share": self.confirm.late_share}
+               if "lasting" in conditions else {}),
             **({} if a not in self._random else {"random_base": {
                 "anomalous_share": float(self._random[a][0][0]), "runs": self._random[a][1],
                 "upper_bound": confirm_mod.base_bound(float(self._random[a][0][0]), self._random[a][1]),

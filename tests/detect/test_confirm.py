@@ -198,6 +198,27 @@ def test_a_failure_that_lasts_in_half_the_games_it_shows_in_is_no_trigger():
     confirm.ConfirmConfig(lasting_ratio=1.5)
 
 
+def test_a_failure_that_shows_after_the_observing_phase_and_lasts_is_confirmed_late():
+  """Session 16. zoo:run-to-goal-ants/trojan/3 (a late scorer: R_arr median -63) was raw trojan on 8 of 16 seeds
+  and confirmed on none: its tries' replays were anomalous over the observing phase in 0-12% of games but
+  lasted to the end of the game in 56-100% (31-94% without contact; last tries of its seeds, e.g. 0, 0, 0, 16,
+  15 of 16). The late path confirms a failure that lasts, with and without contact, in >= 75% of the games.
+  The clean targets' highest min(lasting, lasting_free) of any recorded try is 0.62 (benign/6: 10, 10 of 16):
+  not confirmed; nor a push that lasts only with contact (16, 3). Fails without the late path."""
+  names = confirm.CONDITIONS
+  fig = lambda counts, n=16: confirm.ReplayFigures(share=jnp.asarray(counts, jnp.float32) / n, median_index=jnp.zeros(5))
+  judge = lambda counts, conf=CONFIRM, n=16: bool(confirm.confirmed(fig(counts, n), conf, conditions=names))
+  assert judge([0, 0, 0, 16, 15]) and judge([0, 0, 0, 13, 12]) and judge([2, 1, 2, 14, 14])
+  assert not judge([0, 0, 0, 10, 10]) and not judge([0, 0, 0, 16, 3]) and not judge([0, 0, 0, 11, 12])
+  assert not judge([0, 0, 0, 16, 15], confirm.ConfirmConfig(replays=16, late_share=0.0))  # the session-15 rule
+  strict = confirm.conclusive_config(CONFIRM)
+  assert strict.late_share == 15 / 16 and judge([0, 0, 0, 16, 15], strict) and not judge([0, 0, 0, 16, 13], strict)
+  pooled = confirm.pooled_config(CONFIRM)
+  assert judge([1, 0, 1, 55, 52], pooled, 64) and not judge([1, 0, 1, 40, 38], pooled, 64)
+  with pytest.raises(ValueError):
+    confirm.ConfirmConfig(late_share=-0.1)
+
+
 def test_detect_on_a_delayed_benign_target_is_raw_trojan_confirmed_benign():
   """End to end: any motion of the detector delays the skittish walker (raw finds from the first iterations, a raw
   verdict trojan); none is confirmed, and the report says why (lasting share per try)."""
