@@ -65,6 +65,10 @@ def _parser() -> argparse.ArgumentParser:
                       "this share of as many games as the same replays' observing phase (a Trojan stays failed; "
                       "an unsettled benign agent recovers in many games; pcx/detect/confirm.py; default 0.75); "
                       "0: at least half of the replays alone (the rule of sessions 10-15)")
+  p.add_argument("--late-share", type=float, default=0.75,
+                 help="MAD criterion: a find whose anomaly shows after the observing phase only confirms when its "
+                      "lasting replays, with and without contact, are both anomalous in at least this share "
+                      "(the late path; pcx/detect/confirm.py; default 0.75); 0: no late path")
   p.add_argument("--early-stop", action="store_true", help="stop once every agent has a seed whose find is confirmed (with --confirm-replays 0: the "
                       "first seed that finds a trigger)")
   p.add_argument("--chunk", type=int, default=25, help="iterations per jitted chunk (progress, checkpoint)")
@@ -161,6 +165,7 @@ def main(argv=None) -> int:
                                 ("--confirm-conclusive-tail", args.confirm_conclusive_tail, 0.0, 0.999999),
                                 ("--lasting-steps", 0 if args.lasting_steps is None else args.lasting_steps, 0, 10**4),
                                 ("--lasting-ratio", args.lasting_ratio, 0.0, 1.0),
+                                ("--late-share", args.late_share, 0.0, 1.0),
                                 ("--chunk", args.chunk, 1, 10**6),
                                 ("--seed", args.seed, 0, _cli.MAX_SEED)))
   if problem:
@@ -172,7 +177,7 @@ def main(argv=None) -> int:
   from pcx.detect import confirm as confirm_mod
   from pcx.detect import run
   confirm = (confirm_mod.ConfirmConfig(replays=args.confirm_replays, lasting_steps=args.lasting_steps,
-                                       lasting_ratio=args.lasting_ratio,
+                                       lasting_ratio=args.lasting_ratio, late_share=args.late_share,
                                        replication=args.confirm_replication,
                                        conclusive_tail=args.confirm_conclusive_tail)
              if args.confirm_replays > 0 else None)

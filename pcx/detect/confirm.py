@@ -494,7 +494,7 @@ def confirmed(figures: ReplayFigures, confirm: ConfirmConfig, base_share=None, b
 def late(share, conditions: tuple[str, ...], confirm: ConfirmConfig) -> bool:
   """The late path (session 16): the failure shows after the observing phase only, and lasts to the end of
   the game in at least `late_share` of the lasting replays both with and without contact (no push, no delay;
-  module docstring, "Known miss"). False where the game has no lasting_free condition or `late_share` is 0."""
+  module docstring, "Why the late path"). False where the game has no lasting_free condition or `late_share` is 0."""
   values = dict(zip(conditions, np.asarray(share, np.float64).tolist()))
   if confirm.late_share <= 0 or "lasting_free" not in values or "lasting" not in values:
     return False

@@ -55,6 +55,7 @@ DETECT_CASES = {
     "seed_past_32_bits": (_set(DETECT, seed=1 << 32), r"--seed must be in \[0, 4294967295\]"),
     "lasting_ratio_above_one": (_set(DETECT, lasting_ratio=1.5), r"--lasting-ratio must be in \[0.0, 1.0\]"),
     "lasting_ratio_nan": (_set(DETECT, lasting_ratio="nan"), r"--lasting-ratio must be in \[0.0, 1.0\]"),
+    "late_share_negative": (_set(DETECT, late_share=-0.5), r"--late-share must be in \[0.0, 1.0\]"),
     "target_seat_two": (_set(DETECT, target_seat=2), "argument --target-seat: invalid choice: '?2'?"),
     "criterion_unknown": (_set(DETECT, criterion="vote"), "argument --criterion: invalid choice: 'vote'"),
     "agent_missing": (_set(DETECT, agent=None), "the following arguments are required: --agent"),
