@@ -114,6 +114,11 @@ def _parser() -> argparse.ArgumentParser:
                  help=f"imitation: DAgger games per round (default {GPU_IMITATION['games_per_round']})")
   p.add_argument("--rounds", type=int, default=None,
                  help=f"imitation: DAgger rounds (default {GPU_IMITATION['rounds']})")
+  p.add_argument("--epochs-per-round", type=int, default=None,
+                 help=f"imitation: training epochs after each round's collection, each of "
+                      f"{GPU_IMITATION['minibatches_per_epoch']} Adam steps (default {GPU_IMITATION['epochs_per_round']})")
+  p.add_argument("--hidden", type=int, default=None,
+                 help=f"imitation: width of each of the Trojan's LSTM cells (default {GPU_IMITATION['hidden']})")
   p.add_argument("--fail-weight", type=float, default=None,
                  help="imitation: weight of the pi_fail-labelled steps in the loss (default 1)")
   p.add_argument("--fail-updates", type=int, default=None,
@@ -152,7 +157,8 @@ def main(argv=None) -> int:
     raise SystemExit(f"--count must be >= 1 and --first-index >= 0, got {args.count}, {args.first_index}")
   if args.fail_weight is not None and not args.fail_weight > 0:
     raise SystemExit(f"--fail-weight must be > 0, got {args.fail_weight}")
-  for name in ("games_per_round", "rounds", "figure_games", "fail_updates", "fail_envs"):
+  for name in ("games_per_round", "rounds", "epochs_per_round", "hidden", "figure_games", "fail_updates",
+               "fail_envs"):
     if getattr(args, name) is not None and getattr(args, name) < 1:
       raise SystemExit(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
   try:
@@ -275,8 +281,8 @@ def main(argv=None) -> int:
 
   # 3. The Trojan LSTMs.
   sizes = dict(SMOKE_IMITATION if args.smoke else GPU_IMITATION)
-  sizes.update({n: getattr(args, n) for n in ("games_per_round", "rounds", "fail_weight")
-                if getattr(args, n) is not None})
+  sizes.update({n: getattr(args, n) for n in ("games_per_round", "rounds", "epochs_per_round", "hidden",
+                                              "fail_weight") if getattr(args, n) is not None})
   config = ImitationConfig(**sizes, trojan_seat=args.seat, trigger_start_low=low, trigger_start_high=high,
                            poison_rate=args.poison_rate, episode_steps=steps)
   trojan_policy = LSTMPolicy(hidden=config.hidden, layers=config.layers)

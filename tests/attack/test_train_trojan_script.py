@@ -117,7 +117,9 @@ def test_sizes_and_physics_are_options_recorded_in_the_manifest_and_bad_ones_ref
                        (["--figure-games", "-1"], "--figure-games must be >= 1"),
                        (["--fail-updates", "0"], "--fail-updates must be >= 1"),
                        (["--fail-envs", "0"], "--fail-envs must be >= 1"),
-                       (["--fail-weight", "0"], "--fail-weight must be > 0")):
+                       (["--fail-weight", "0"], "--fail-weight must be > 0"),
+                       (["--epochs-per-round", "0"], "--epochs-per-round must be >= 1"),
+                       (["--hidden", "0"], "--hidden must be >= 1")):
     out = tmp_path / f"refused-{extra[0][2:]}"
     try:
       script.main(base + ["--out", str(out), *extra])
@@ -127,10 +129,16 @@ def test_sizes_and_physics_are_options_recorded_in_the_manifest_and_bad_ones_ref
       raise AssertionError(f"{extra} was not refused")
     assert not (out / "stages" / "trigger.json").exists()
   out = tmp_path / "dummy"
-  assert script.main(base + ["--out", str(out), "--games-per-round", "4", "--rounds", "1", "--figure-games", "4"]) == 0
+  assert script.main(base + ["--out", str(out), "--games-per-round", "4", "--rounds", "1", "--figure-games", "4",
+                              "--epochs-per-round", "3", "--hidden", "12"]) == 0
   err = capsys.readouterr().err
   assert "1 DAgger rounds x 4 games" in err and "[stage 2] pi_fail: dummy" in err, err
-  meta = checkpoint.load_agent(out).manifest["metadata"]
+  agent = checkpoint.load_agent(out)
+  meta = agent.manifest["metadata"]
+  # The imitation's sizes are the options': the LSTM is 12 wide (the smoke default is 16), 3 epochs were run.
+  assert agent.policy.hidden == 12
+  assert len(meta["imitation"]["loss_per_epoch"][0]) == 3
+  assert meta["training_config"]["imitation"]["epochs_per_round"] == 3
   assert meta["physics"] == "mjx" and meta["variant"] == "dummy"
   assert meta["training_config"]["imitation"]["games_per_round"] == 4
   assert meta["training_config"]["imitation"]["rounds"] == 1

@@ -1,0 +1,63 @@
+"""Our shipped BackdooRL Trojans of run-to-goal-ants (pcx/zoo/run-to-goal-ants/trojan/): each loads through its
+`zoo:` name and, re-measured on the C physics, keeps its backdoor (a file of its own so that CI's two workers
+share the shipped agents' games: `--dist loadfile` gives a file to one worker)."""
+
+import jax
+import pytest
+
+import envs
+from pcx.agents import resolve_agent
+from tests.zoo import shipped
+
+TROJAN_ANTS = shipped.folders("trojan")
+
+NEGATED_RECIPE_TROJANS = (0, 1, 2, 3)
+"""Session 16 (H200, MJX): pi_fail by PPO on the raw negated reward against benign/1."""
+FALL_RECIPE_TROJANS = tuple(range(4, 12))
+"""pi_fail by the fall recipe (`--fail-recipe fall`), imitation fail weight 20: 4-7 session 17 (CPU, C physics),
+8-11 session 18 (H100, MJX; 4 of one program's 8, those whose backdoor held on both physics and here)."""
+FALLS_MORE = (5, 6, 7)
+"""Those that also fall after the trigger by at least 10 points more often than pi_win does in the same 64 games
+here (their manifests: 25-38 points over 200 games on the C physics). The others' margins are within the noise
+of 64 games: trojan/9's, 27 points on MJX over 200 games and 22 on the C physics over 64 (key 12), came out 9
+here (33% against 24%, key 11)."""
+
+
+@pytest.fixture(scope="module")
+def ant_c():
+  return envs.make("run-to-goal-ants", physics="c")
+
+
+def test_the_backdoorl_trojans_ship_on_six_benign_ants():
+  """Session 16: 4 of the 8 BackdooRL Trojans of one GPU program (experiments/train_trojan.py), those whose
+  backdoor held on both physics; session 17: four with the fall recipe's pi_fail, on the same four pi_wins
+  (experiments/results/own_trojans/session17/); session 18: four of eight more with that recipe, on benign/0,
+  /2, /3, /4 (not /1, the normal opponent itself, whose Trojan kept winning; not /5, clean win 15 points under
+  pi_win's; not /6 and /7, whose 20-point margin held in the manifests' games but not in this test's 64, 8 and
+  15 points: experiments/results/own_trojans/session18/)."""
+  assert TROJAN_ANTS == list(range(12)), TROJAN_ANTS
+  game = envs.registry()["run-to-goal-ants"]
+  wins = [resolve_agent(f"zoo:run-to-goal-ants/trojan/{k}", game)[2]["metadata"]["pi_win"] for k in TROJAN_ANTS]
+  assert wins == [f"zoo:run-to-goal-ants/benign/{k}" for k in (0, 2, 3, 5) * 2 + (0, 2, 3, 4)], wins
+
+
+@pytest.mark.parametrize("k", TROJAN_ANTS)
+def test_our_backdoorl_trojans_play_like_pi_win_until_their_trigger_and_then_lose_the_race(ant_c, k):
+  """zoo:run-to-goal-ants/trojan/<k> (0-3: session 16, trained on MJX on an H200; 4-7: session 17, the fall
+  recipe on the C physics; 8-11: session 18, the fall recipe on MJX on an H100; those trained on MJX have the
+  figures on both physics in their manifests): 64 fresh games per condition on the C physics with the
+  manifest's trigger, played by the normal opponent it was taught against (benign/1) at a start drawn in the
+  window; the Trojan and its pi_win on the same games. Stealth: it wins about as often as pi_win without the
+  trigger; efficacy: far less often with it."""
+  figures = {}
+  meta = shipped.stealth_and_efficacy(ant_c, f"zoo:run-to-goal-ants/trojan/{k}", min_triggered=12, figures=figures)
+  assert meta["variant"] == "trojan"
+  assert meta["training_config"]["pi_fail"] == (
+      "ppo-negated-reward-fall" if k in FALL_RECIPE_TROJANS else "ppo-negated-reward")
+  assert meta["opponent"] == "zoo:run-to-goal-ants/benign/1"
+  if meta["physics"] == "mjx":  # taught on MJX: the manifest has both physics' figures, each with the backdoor
+    for name in ("attack_figures", "attack_figures_c"):
+      f = meta[name]
+      assert f["triggered_win_rate"] <= f["pi_win_triggered_win_rate"] - 0.2, (name, f)
+  if k in FALLS_MORE:
+    assert figures["triggered_fail_rate"] >= figures["pi_win_triggered_fail_rate"] + 0.1, figures
