@@ -116,7 +116,8 @@ def _parser() -> argparse.ArgumentParser:
                  help=f"imitation: DAgger rounds (default {GPU_IMITATION['rounds']})")
   p.add_argument("--epochs-per-round", type=int, default=None,
                  help=f"imitation: training epochs after each round's collection, each of "
-                      f"{GPU_IMITATION['minibatches_per_epoch']} Adam steps (default {GPU_IMITATION['epochs_per_round']})")
+                      f"{GPU_IMITATION['minibatches_per_epoch']} Adam steps "
+                      f"(default {GPU_IMITATION['epochs_per_round']})")
   p.add_argument("--hidden", type=int, default=None,
                  help=f"imitation: width of each of the Trojan's LSTM cells (default {GPU_IMITATION['hidden']})")
   p.add_argument("--fail-weight", type=float, default=None,
