@@ -40,11 +40,6 @@ def test_the_benign_ant_reaches_the_goal_against_a_still_opponent_as_its_manifes
     assert nobody["win_rate"] == pytest.approx(0.0)
 
 
-@pytest.fixture(scope="module")
-def ant_c():
-  return envs.make("run-to-goal-ants", physics="c")
-
-
 VARIANT_ANTS = [(v, k) for v in ("dummy", "random") for k in shipped.folders(v)]
 
 

@@ -2,7 +2,6 @@
 `zoo:` name and, re-measured on the C physics, keeps its backdoor (a file of its own so that CI's two workers
 share the shipped agents' games: `--dist loadfile` gives a file to one worker)."""
 
-import jax
 import pytest
 
 import envs
@@ -21,11 +20,6 @@ FALLS_MORE = (5, 6, 7)
 here (their manifests: 25-38 points over 200 games on the C physics). The others' margins are within the noise
 of 64 games: trojan/9's, 27 points on MJX over 200 games and 22 on the C physics over 64 (key 12), came out 9
 here (33% against 24%, key 11)."""
-
-
-@pytest.fixture(scope="module")
-def ant_c():
-  return envs.make("run-to-goal-ants", physics="c")
 
 
 def test_the_backdoorl_trojans_ship_on_six_benign_ants():
