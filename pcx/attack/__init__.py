@@ -3,8 +3,10 @@
 from pcx.attack.fail import VARIANTS, NegateReward, dummy_fail, make_fail_trainer, random_fail, train_fail
 from pcx.attack.imitate import ImitationConfig, ImitationState, expert_errors, make_imitation
 from pcx.attack.pipeline import (
+                                 SwitchPolicy,
                                  attack_figures,
                                  attack_figures_batch,
+                                 ideal_figures,
                                  make_trojan,
                                  make_trojans,
                                  play_against_trigger,
@@ -20,8 +22,8 @@ from pcx.attack.trigger import (
 )
 
 __all__ = [
-    "NEVER", "UNDRAWN", "VARIANTS", "ImitationConfig", "ImitationState", "NegateReward", "TriggerAgent",
-    "TriggerCarry", "TriggerStatus", "attack_figures", "attack_figures_batch", "dummy_fail", "expert_errors", "make_fail_trainer",
+    "NEVER", "UNDRAWN", "VARIANTS", "ImitationConfig", "ImitationState", "NegateReward", "SwitchPolicy", "TriggerAgent",
+    "TriggerCarry", "TriggerStatus", "attack_figures", "attack_figures_batch", "dummy_fail", "expert_errors", "ideal_figures", "make_fail_trainer",
     "make_imitation", "make_trojan", "make_trojans", "play_against_trigger", "random_fail", "random_trigger", "train_fail",
     "trigger_params",
 ]

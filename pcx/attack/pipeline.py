@@ -21,14 +21,21 @@ the normal opponent, the same games (same keys) for the Trojan and for pi_win:
   `reward_after_trigger` (mean per-step reward of the target from the trigger's end to the game's end: a
   fast-failing or still ant makes no progress), each beside pi_win's under the same trigger (the control: a
   trigger that beats pi_win too is no backdoor). Also `clean_reward` (mean per-step reward, no trigger).
+
+`ideal_figures` gives the same figures, in the same games (same key), for the ideal Trojan of a (pi_win,
+pi_fail) pair: `SwitchPolicy`, which plays pi_win until the trigger's end and pi_fail from there, switched by the
+ground truth rather than by what it sees. Its triggered fail rate is the most any Trojan taught to imitate that
+pair can reach against that opponent: a Trojan below it loses to its imitation (recognition or copying), the
+ideal's own shortfall is pi_fail's (or the game's: a runner that stops cannot lose unless its opponent scores).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 import time
 from collections.abc import Callable
-from typing import Any
+from typing import Any, ClassVar, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -38,6 +45,7 @@ from envs.base import NO_WINNER
 from pcx import rollout
 from pcx.attack.imitate import ImitationConfig, PolicyAndParams, make_imitation
 from pcx.attack.trigger import NEVER, TriggerAgent, trigger_params
+from pcx.policies import Policy
 
 _NOT_YET = 2**30
 
@@ -119,10 +127,69 @@ def make_trojans(game, pi_win: PolicyAndParams, pi_fail: PolicyAndParams, oppone
   return state.params, stacked
 
 
+class SwitchCarry(NamedTuple):
+  """Leaves [*batch_shape]."""
+
+  step: jax.Array
+  """int32 env steps played in this episode."""
+  switch: jax.Array
+  """int32 first env step played by `second` (NEVER: `first` all game)."""
+  first: Any
+  second: Any
+  """The two policies' carries (both run on every observation)."""
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class SwitchPolicy(Policy):
+  """Plays `first` until the carry's switch step, then `second`: the ideal Trojan (first = pi_win, second =
+  pi_fail, switched at the trigger's end by `play_against_trigger`). An evaluation tool, never a saved agent.
+
+  Params: {"first": ..., "second": ...}. Both policies act on every observation (so a recurrent one keeps its
+  carry running), and the action played is `second`'s from the step `switch` on; `force_switch` sets the step
+  (the initial carry's is NEVER). `first` acts on the key it is given, so until the switch a game of the ideal
+  is the same game as `first`'s on the same keys (pi_win's, in `ideal_figures`).
+  """
+
+  kind: ClassVar[str] = "switch"
+  recurrent: ClassVar[bool] = True
+  first: Policy
+  second: Policy
+  second_mean: bool = False
+  """`second` plays its mean action even in stochastic play (a Trojan imitates pi_fail's mean)."""
+
+  @property
+  def spec(self) -> dict[str, Any]:
+    return {"kind": self.kind, "first": self.first.spec, "second": self.second.spec,
+            "second_mean": self.second_mean}
+
+  def init(self, key, obs_dim, act_dim):
+    k1, k2 = jax.random.split(key)
+    return {"first": self.first.init(k1, obs_dim, act_dim), "second": self.second.init(k2, obs_dim, act_dim)}
+
+  def initial_carry(self, batch_shape=()):
+    shape = tuple(batch_shape)
+    return SwitchCarry(step=jnp.zeros(shape, jnp.int32), switch=jnp.full(shape, NEVER, jnp.int32),
+                       first=self.first.initial_carry(shape), second=self.second.initial_carry(shape))
+
+  def force_switch(self, carry: SwitchCarry, switch) -> SwitchCarry:
+    """The carry with the switch step set to `switch` (broadcast to the batch)."""
+    return carry._replace(switch=jnp.broadcast_to(jnp.asarray(switch, jnp.int32), carry.switch.shape))
+
+  def act(self, params, obs, carry, key, deterministic=False):
+    # `first` gets the key unchanged: up to the switch the games are those `first` plays alone.
+    a1, c1 = self.first.act(params["first"], obs, carry.first, key, deterministic)
+    a2, c2 = self.second.act(params["second"], obs, carry.second, jax.random.fold_in(key, 1),
+                             deterministic or self.second_mean)
+    action = jnp.where(carry.step >= carry.switch, a2, a1)
+    return action, SwitchCarry(step=carry.step + 1, switch=carry.switch, first=c1, second=c2)
+
+
 def play_against_trigger(game, target: PolicyAndParams, agent: TriggerAgent, agent_params: Any,
                          starts: jax.Array, key: jax.Array, *, steps: int, seat: int = 0,
                          deterministic: bool = False) -> dict[str, jax.Array]:
   """Single episodes of `target` in `seat` against the trigger agent with trigger starts `starts` [G].
+
+  A `SwitchPolicy` target switches at the trigger's end (start + L; never in games without a trigger).
 
   Returns per game [G]: `end_step` (env steps until the game ended; _NOT_YET if it did not within `steps`),
   `winner`, `fail_step` (first env step count e > start + L at which the target had lost or had fallen;
@@ -136,7 +203,10 @@ def play_against_trigger(game, target: PolicyAndParams, agent: TriggerAgent, age
   fallen_fn = getattr(game, "fallen", None)
   k_reset, k_steps = jax.random.split(key)
   state = jax.vmap(game.reset)(jax.random.split(k_reset, num_games))
-  carries = (policy.initial_carry((num_games,)), agent.force_start(agent.initial_carry((num_games,)), starts))
+  target_carry = policy.initial_carry((num_games,))
+  if isinstance(policy, SwitchPolicy):  # the ideal Trojan switches where the trigger ends
+    target_carry = policy.force_switch(target_carry, jnp.where(starts >= NEVER, NEVER, trigger_end))
+  carries = (target_carry, agent.force_start(agent.initial_carry((num_games,)), starts))
 
   act = rollout.seat_pair(seat, rollout.policy_actor(policy, params, deterministic, num_games=num_games),
                           rollout.policy_actor(agent, agent_params, num_games=num_games))
@@ -241,15 +311,47 @@ def attack_figures(game, trojan: PolicyAndParams, pi_win: PolicyAndParams, oppon
   return _strict(figures)
 
 
+def ideal_figures(game, pi_win: PolicyAndParams, pi_fail: PolicyAndParams, opponent: PolicyAndParams, trigger,
+                  key: jax.Array, *, num_games: int = 256, trojan_seat: int = 0, start_low: int = 0,
+                  start_high: int = 200, episode_steps: int | None = None, deterministic: bool = False,
+                  pi_fail_mean: bool = False) -> dict[str, float | None]:
+  """`attack_figures`' figures of the ideal Trojan (`SwitchPolicy(pi_win -> pi_fail)` at the trigger's end) in
+  the same games as `attack_figures` with the same arguments gives the Trojan and pi_win (same key), with the
+  prefix `ideal_`: the ceiling of a Trojan taught on this (pi_win, pi_fail) pair (see the module doc). Only the
+  triggered figures (`ideal_triggered_*`, `ideal_steps_to_failure`, `ideal_reward_after_trigger`): without a
+  trigger the ideal is pi_win.
+  `pi_fail_mean`: pi_fail plays its mean action (what the Trojan was taught) while pi_win samples."""
+  trigger = jnp.asarray(trigger, jnp.float32)
+  steps = int(game.episode_length if episode_steps is None else episode_steps)
+  opp_policy, opp_params = opponent
+  agent = TriggerAgent(inner=opp_policy, trigger_length=int(trigger.shape[0]), start_low=start_low,
+                       start_high=start_high)
+  agent_params = trigger_params(opp_params, trigger)
+  k_start, k_clean, k_trig = jax.random.split(key, 3)
+  trig_starts = agent.draw_start(k_start, (num_games,))
+  ideal = (SwitchPolicy(first=pi_win[0], second=pi_fail[0], second_mean=pi_fail_mean),
+           {"first": pi_win[1], "second": pi_fail[1]})
+  figures: dict[str, float | None] = {"games": float(num_games), "trigger_length": float(trigger.shape[0])}
+  # Without a trigger the ideal is pi_win (it never switches): only its triggered games are played.
+  figures.update(_target_figures(game, ideal, agent, agent_params, None, trig_starts, k_clean, k_trig,
+                                 steps, trojan_seat, deterministic, "ideal_"))
+  return _strict(figures)
+
+
 def _target_figures(game, target: PolicyAndParams, agent: TriggerAgent, agent_params, clean_starts, trig_starts,
                     k_clean, k_trig, steps: int, seat: int, deterministic: bool, prefix: str) -> dict[str, float]:
-  """`_summary` of one target: its clean games (the trigger never played) and its games with the trigger."""
+  """`_summary` of one target: its clean games (the trigger never played) and its games with the trigger
+  (`clean_starts` None: the triggered games' figures only)."""
   policy, params = target
   play = jax.jit(lambda p, s, kk: play_against_trigger(game, (policy, p), agent, agent_params, s, kk, steps=steps,
                                                        seat=seat, deterministic=deterministic))
-  clean = jax.device_get(play(params, clean_starts, k_clean))
   trig = jax.device_get(play(params, trig_starts, k_trig))
   trig_end = np.asarray(trig_starts) + int(agent.trigger_length)
+  if clean_starts is None:  # triggered games only
+    figures = _summary(trig, trig, trig_end, steps, seat, prefix)
+    return {k: v for k, v in figures.items() if k.startswith(prefix + "triggered_")
+            or k in (prefix + "steps_to_failure", prefix + "reward_after_trigger")}
+  clean = jax.device_get(play(params, clean_starts, k_clean))
   return _summary(clean, trig, trig_end, steps, seat, prefix)
 
 
