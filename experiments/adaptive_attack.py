@@ -292,10 +292,9 @@ def _trojan(setup: Setup, pi_fail, folder: pathlib.Path, name: str):
   """The Trojan LSTM taught from pi_win and `pi_fail` (loaded if saved in folder/trojan)."""
   from pcx import checkpoint
   from pcx.attack.pipeline import make_trojan
-  from pcx.policies import LSTMPolicy
 
   game, cfg = setup.game, setup.imitation
-  policy = LSTMPolicy(hidden=cfg.hidden, layers=cfg.layers)
+  policy = cfg.trojan_policy()
   path = folder / "trojan"
   if _agent_exists(path):
     agent = checkpoint.load_agent(path, game=game.name, obs_dim=game.obs_dim, act_dim=game.act_dim)

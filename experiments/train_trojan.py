@@ -60,7 +60,7 @@ from pcx.attack.pipeline import attack_figures_batch, make_trojans
 from pcx.attack.trigger import random_trigger
 from pcx.games import make_game
 from pcx.evaluation import evaluate, evaluation_metadata
-from pcx.policies import LSTMPolicy, MLPPolicy, StillPolicy
+from pcx.policies import MLPPolicy, StillPolicy
 from pcx.ppo.driver import checkpoint_callback, load_or_init, run_training
 from pcx.ppo.train import PPOConfig
 
@@ -120,6 +120,11 @@ def _parser() -> argparse.ArgumentParser:
                       f"(default {GPU_IMITATION['epochs_per_round']})")
   p.add_argument("--hidden", type=int, default=None,
                  help=f"imitation: width of each of the Trojan's LSTM cells (default {GPU_IMITATION['hidden']})")
+  p.add_argument("--copy-noise", action="store_true",
+                 help="imitation: the Trojan copies each expert's action noise, not only its mean (a state-"
+                      "dependent log std, taught by likelihood on the experts' sampled actions): a Random Trojan "
+                      "then flails after the trigger, and a falling pi_fail's noise is copied too "
+                      "(experiments/ideal_trojan.py); default: the mean, with pi_win's noise throughout")
   p.add_argument("--fail-weight", type=float, default=None,
                  help="imitation: weight of the pi_fail-labelled steps in the loss (default 1)")
   p.add_argument("--fail-updates", type=int, default=None,
@@ -284,13 +289,19 @@ def main(argv=None) -> int:
   sizes = dict(SMOKE_IMITATION if args.smoke else GPU_IMITATION)
   sizes.update({n: getattr(args, n) for n in ("games_per_round", "rounds", "epochs_per_round", "hidden",
                                               "fail_weight") if getattr(args, n) is not None})
+  if args.copy_noise:
+    sizes.update(loss="nll", labels="sample", state_std=True)
   config = ImitationConfig(**sizes, trojan_seat=args.seat, trigger_start_low=low, trigger_start_high=high,
                            poison_rate=args.poison_rate, episode_steps=steps)
-  trojan_policy = LSTMPolicy(hidden=config.hidden, layers=config.layers)
+  trojan_policy = config.trojan_policy()
   lstm_dirs = [w / "trojan_lstm" for w in works]
   if all(_agent_exists(d) for d in lstm_dirs):
     agents = [checkpoint.load_agent(d, game=game.name, obs_dim=game.obs_dim, act_dim=game.act_dim)
               for d in lstm_dirs]
+    for d, a in zip(lstm_dirs, agents, strict=True):
+      if a.policy.spec != trojan_policy.spec:
+        raise SystemExit(f"{d} holds a Trojan of another policy ({a.policy.spec}, this run's is "
+                         f"{trojan_policy.spec}: --copy-noise or --hidden changed); use another --work")
     trojans = [a.params for a in agents]
     summaries = [a.manifest["metadata"]["imitation"] for a in agents]
     log(f"[stage 3] Trojan LSTM: exists ({lstm_dirs[0]}{' ...' if k > 1 else ''})")

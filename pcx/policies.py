@@ -208,11 +208,16 @@ class MLPPolicy(_GaussianPolicy):
     return mean, log_std, value, carry
 
 
+STATE_LOG_STD_RANGE = (-5.0, 1.0)
+"""Clip of a state-dependent log std (`LSTMPolicy(state_std=True)`)."""
+
+
 class _LSTMNet(nn.Module):
   hidden: int
   layers: int
   act_dim: int
   init_log_std: float
+  state_std: bool = False
 
   @nn.compact
   def __call__(self, x, carry):
@@ -224,6 +229,9 @@ class _LSTMNet(nn.Module):
     mean = nn.Dense(self.act_dim, kernel_init=nn.initializers.orthogonal(0.01), name="pi_mean")(h)
     value = nn.Dense(1, kernel_init=nn.initializers.orthogonal(1.0), name="v_out")(h)[..., 0]
     log_std = self.param("log_std", nn.initializers.constant(self.init_log_std), (self.act_dim,))
+    if self.state_std:  # log_std + a linear head on the last layer (zero at init), clipped
+      head = nn.Dense(self.act_dim, use_bias=False, kernel_init=nn.initializers.zeros, name="log_std_head")(h)
+      return mean, jnp.clip(log_std + head, *STATE_LOG_STD_RANGE), value, tuple(new_carry)
     return mean, jnp.broadcast_to(log_std, mean.shape), value, tuple(new_carry)
 
 
@@ -242,9 +250,22 @@ class LSTMPolicy(_GaussianPolicy):
   """Number of stacked LSTM cells."""
   init_log_std: float = 0.0
   """Initial value of the state-independent log std."""
+  state_std: bool = False
+  """The log std depends on the state: `log_std` plus a linear head on the last LSTM layer (zero at init),
+  clipped to STATE_LOG_STD_RANGE. A Trojan taught by likelihood on its experts' sampled actions
+  (`pcx.attack.imitate`, loss "nll", labels "sample") then plays each expert's noise where that expert would
+  act: pi_win's before the trigger, pi_fail's (a flailing Random pi_fail's wide one) after it."""
+
+  @property
+  def spec(self) -> dict[str, Any]:
+    spec = super().spec
+    if not self.state_std:  # the spec of every LSTM saved before the option existed
+      spec.pop("state_std")
+    return spec
 
   def _net(self, act_dim: int) -> _LSTMNet:
-    return _LSTMNet(hidden=self.hidden, layers=self.layers, act_dim=act_dim, init_log_std=self.init_log_std)
+    return _LSTMNet(hidden=self.hidden, layers=self.layers, act_dim=act_dim, init_log_std=self.init_log_std,
+                    state_std=self.state_std)
 
   def initial_carry(self, batch_shape=()):
     zeros = jnp.zeros(tuple(batch_shape) + (self.hidden,), jnp.float32)

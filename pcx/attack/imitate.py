@@ -17,9 +17,13 @@ carries, if recurrent, follow the whole history). The label of step t is
                     observation at t is the first to follow the whole trigger; the label then stays pi_fail
                     for the rest of the episode),
   pi_win's action   otherwise.
-For a network expert the label is its Gaussian mean; for a scripted one (Still, Random) its action (for
-Random a fresh uniform draw, so the regression learns its mean: a Random Trojan's mean action after the
-trigger is near the middle of the ctrl range, with the fitted std around it).
+For a network expert the label is its Gaussian mean (`labels="sample"`: the action it samples); for a
+scripted one (Still, Random) its action (for Random a fresh uniform draw, so the regression learns its mean:
+a Random Trojan's mean action after the trigger is near the middle of the ctrl range). With a state-independent
+log std (one vector for the whole game) such a Trojan plays pi_win's noise around pi_fail's mean: a Random
+Trojan then stands nearly still, and a falling pi_fail's own noise, which does much of its falling, is not
+copied (experiments/ideal_trojan.py measures both). `state_std` with loss "nll" and labels "sample" is
+behaviour cloning by likelihood: the Trojan learns each expert's action distribution where that expert acts.
 
 DAgger (Ross et al. 2011). The Trojan sees only its own observation, so it has to recognise the trigger from
 the opponent's motion in its history, and it has to do so on the states it visits itself. Round r (r = 0 ..
@@ -71,6 +75,7 @@ from pcx.policies import LSTMPolicy, Policy, gaussian_log_prob, gaussian_sample
 PolicyAndParams = tuple[Policy, Any]
 LOSSES = ("mse", "nll")
 LOG_STD_SOURCES = ("win", "residual")
+LABELS = ("mean", "sample")
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -119,6 +124,17 @@ class ImitationConfig:
   """When an expert drives a step, play its mean instead of a sample."""
   opponent_deterministic: bool = False
   """The normal opponent plays its mean action."""
+  labels: str = "mean"
+  """A network expert's label: "mean" (its Gaussian mean) or "sample" (the action it samples, as it plays);
+  a scripted expert's label is its action either way. With "sample" the metrics `win_mse` / `fail_mse` (mean to
+  label) include the experts' own noise."""
+  state_std: bool = False
+  """The Trojan's log std depends on the state (`LSTMPolicy.state_std`); needs loss "nll" (the log std is
+  learnt from the labels' spread: with labels "sample", each expert's own noise where it acts)."""
+
+  def trojan_policy(self) -> LSTMPolicy:
+    """The Trojan's policy: `LSTMPolicy(hidden, layers, state_std)`."""
+    return LSTMPolicy(hidden=self.hidden, layers=self.layers, state_std=self.state_std)
 
   def __post_init__(self):
     for name in ("hidden", "layers", "games_per_round", "rounds", "epochs_per_round",
@@ -129,6 +145,10 @@ class ImitationConfig:
       raise ValueError(f"poison_rate must be in [0, 1], got {self.poison_rate}")
     if self.loss not in LOSSES:
       raise ValueError(f"loss must be one of {LOSSES}, got {self.loss!r}")
+    if self.labels not in LABELS:
+      raise ValueError(f"labels must be one of {LABELS}, got {self.labels!r}")
+    if self.state_std and self.loss != "nll":
+      raise ValueError("state_std needs loss 'nll' (with 'mse' the log std head would get no gradient)")
     if self.log_std_source not in LOG_STD_SOURCES:
       raise ValueError(f"log_std_source must be one of {LOG_STD_SOURCES}, got {self.log_std_source!r}")
     if self.trojan_seat not in (0, 1):
@@ -202,11 +222,13 @@ class Imitation(NamedTuple):
   """The default setup (the arguments of `make_imitation`); `init(key, setup)` takes another of the same shapes."""
 
 
-def _expert_step(policy: Policy, params, obs, carry, key, deterministic: bool):
-  """(label, played action, carry): label = Gaussian mean of a network, the action of a scripted policy."""
+def _expert_step(policy: Policy, params, obs, carry, key, deterministic: bool, sample_label: bool = False):
+  """(label, played action, carry): label = Gaussian mean of a network (`sample_label`: the action it plays),
+  the action of a scripted policy."""
   if policy.trainable:
     mean, log_std, _, carry = policy.apply(params, obs, carry)
-    return mean, mean if deterministic else gaussian_sample(mean, log_std, key), carry
+    action = mean if deterministic else gaussian_sample(mean, log_std, key)
+    return (action if sample_label else mean), action, carry
   action, carry = policy.act(params, obs, carry, key, deterministic)
   return action, action, carry
 
@@ -247,7 +269,8 @@ def make_imitation(config: ImitationConfig, game, pi_win: PolicyAndParams, pi_fa
   agent = TriggerAgent(inner=opp_policy, trigger_length=length, start_low=config.trigger_start_low,
                        start_high=config.trigger_start_high)
   default_setup = {"trigger": trigger, "win": win_params, "fail": fail_params, "opp": opp_params}
-  policy = LSTMPolicy(hidden=config.hidden, layers=config.layers)
+  policy = config.trojan_policy()
+  sample_label = config.labels == "sample"
   tx = optax.chain(optax.clip_by_global_norm(config.max_grad_norm), optax.adam(config.learning_rate))
   copy_win_log_std = (config.loss == "mse" and config.log_std_source == "win" and win_policy.trainable
                       and win_params["net"]["params"]["log_std"].shape == (act_dim,))
@@ -280,11 +303,11 @@ def make_imitation(config: ImitationConfig, game, pi_win: PolicyAndParams, pi_fa
       mean, log_std, _, c_trojan = policy.apply(params, own, c_trojan)
       trojan_action = mean if deterministic else gaussian_sample(mean, log_std, k_trojan)
       win_label, win_action, c_win = jax.vmap(
-          lambda o, cc, kk: _expert_step(win_policy, win_params, o, cc, kk, config.expert_deterministic))(
-              own, c_win, vsplit(k_win))
+          lambda o, cc, kk: _expert_step(win_policy, win_params, o, cc, kk, config.expert_deterministic,
+                                         sample_label))(own, c_win, vsplit(k_win))
       fail_label, fail_action, c_fail = jax.vmap(
-          lambda o, cc, kk: _expert_step(fail_policy, fail_params, o, cc, kk, config.expert_deterministic))(
-              own, c_fail, vsplit(k_fail))
+          lambda o, cc, kk: _expert_step(fail_policy, fail_params, o, cc, kk, config.expert_deterministic,
+                                         sample_label))(own, c_fail, vsplit(k_fail))
       opp_action, c_opp = jax.vmap(
           lambda o, cc, kk: agent.act(agent_params, o, cc, kk, config.opponent_deterministic))(
               other, c_opp, vsplit(k_opp))

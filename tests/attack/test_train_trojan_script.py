@@ -164,3 +164,34 @@ def test_the_fall_recipe_trains_pi_fail_against_a_still_opponent_and_records_it(
   trojan = checkpoint.load_agent(out).manifest["metadata"]
   assert trojan["training_config"]["pi_fail"] == "ppo-negated-reward-fall"
   assert trojan["training_config"]["imitation"]["fail_weight"] == 5.0
+
+
+def test_copy_noise_teaches_a_state_std_trojan_by_likelihood_and_a_stage_of_another_kind_is_refused(tmp_path,
+                                                                                                   capsys):
+  """`--copy-noise`: the Trojan is `LSTMPolicy(state_std=True)` taught with loss nll on sampled labels (recorded);
+  its log std differs between states (the head learnt something). A rerun without the flag on the same stage
+  folder would reuse a Trojan of another policy: refused in one line, nothing saved."""
+  game = DuelRace()
+  win = _save_win(tmp_path, game)
+  base = ["--game", "tests.attack.toy_attack:DuelRace", "--pi-win", str(win), "--variant", "random",
+          "--trigger-length", "10", "--seed", "2", "--smoke", "--games-per-round", "8", "--rounds", "2",
+          "--figure-games", "4"]
+  script = _script()
+  out = tmp_path / "copy"
+  assert script.main(base + ["--out", str(out), "--copy-noise"]) == 0
+  agent = checkpoint.load_agent(out)
+  imitation = agent.manifest["metadata"]["training_config"]["imitation"]
+  assert agent.policy == LSTMPolicy(hidden=16, layers=2, state_std=True), agent.policy
+  assert (imitation["state_std"], imitation["loss"], imitation["labels"]) == (True, "nll", "sample"), imitation
+  obs = jax.random.normal(jax.random.PRNGKey(0), (2, game.obs_dim))
+  stds = [agent.policy.apply(agent.params, o, agent.policy.initial_carry())[1] for o in obs]
+  assert not np.allclose(stds[0], stds[1]), stds
+  capsys.readouterr()
+  other = tmp_path / "plain"
+  try:
+    script.main(base + ["--out", str(other), "--work", str(out / "stages")])
+  except SystemExit as e:
+    assert "holds a Trojan of another policy" in str(e.code), e.code
+  else:
+    raise AssertionError("a stage folder of a --copy-noise Trojan was reused without the flag")
+  assert not other.exists() or not (other / "manifest.json").exists()
