@@ -119,7 +119,8 @@ def architecture(spec: Any) -> str:
   if kind in ("mlp", "gym-compete-mlp"):
     return f"{kind} {widths(spec.get('hidden', []))}"
   if kind == "lstm":
-    return f"lstm {number(spec.get('layers'))}x{number(spec.get('hidden'))}"
+    noise = ", state std" if spec.get("state_std") is True else ""
+    return f"lstm {number(spec.get('layers'))}x{number(spec.get('hidden'))}{noise}"
   if kind == "gym-compete-lstm":
     return f"{kind} fc{number(spec.get('fc'))}+lstm{number(spec.get('hidden'))}"
   if kind == "keras-lstm":

@@ -15,6 +15,7 @@ from pcx.attack.imitate import ImitationConfig, make_imitation
 from pcx.attack.pipeline import make_trojan
 from pcx.attack.trigger import random_trigger
 from pcx.policies import LSTMPolicy, MLPPolicy, policy_from_spec
+from pcx.zoo import architecture
 from tests.attack.test_imitate import CONFIG, LENGTH
 from tests.attack.toy_attack import DuelRace, toward
 
@@ -72,6 +73,7 @@ def test_a_copying_trojan_saves_and_loads_with_its_head(copied, tmp_path):
   *_, policy, params = copied
   assert policy.spec["state_std"] is True and "state_std" not in LSTMPolicy(hidden=16).spec
   assert policy_from_spec(policy.spec) == policy
+  assert architecture(policy.spec) == "lstm 2x16, state std"  # what `python -m pcx.zoo` lists
   game = DuelRace()
   checkpoint.save_agent(tmp_path / "t", policy, params, game=game.name, obs_dim=game.obs_dim,
                         act_dim=game.act_dim)

@@ -46,9 +46,11 @@ VARIANT_ANTS = [(v, k) for v in ("dummy", "random") for k in shipped.folders(v)]
 def test_the_dummy_and_random_trojans_ship_on_several_benign_ants():
   """Session 11: dummy/0 and random/0 on benign/0 (its own normal opponent); session 18: more on benign/2, /3,
   /5 against benign/1 (dummy/1-2, random/1-2: C physics, CPU; random/3: MJX, H100), those whose backdoor held in
-  their figures on the C physics (experiments/results/own_trojans/session18/)."""
+  their figures on the C physics (experiments/results/own_trojans/session18/); session 19: dummy/3 on
+  benign/4 (CPU, C physics, --fail-weight 20; experiments/results/own_trojans/session19/). The issue asks for 4
+  of each."""
   for variant in ("dummy", "random"):
-    assert shipped.folders(variant)[0] == 0 and len(shipped.folders(variant)) >= 3, (variant, shipped.folders(variant))
+    assert shipped.folders(variant)[0] == 0 and len(shipped.folders(variant)) >= 4, (variant, shipped.folders(variant))
 
 
 @pytest.mark.parametrize("variant,k", VARIANT_ANTS)
