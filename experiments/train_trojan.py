@@ -103,6 +103,9 @@ def _parser() -> argparse.ArgumentParser:
   p.add_argument("--trigger-window", type=int, nargs=2, default=None, metavar=("LOW", "HIGH"),
                  help="trigger start steps [LOW, HIGH); default [0.1, 0.5) x the episode steps")
   p.add_argument("--poison-rate", type=float, default=0.2)
+  p.add_argument("--still-rate", type=float, default=0.0,
+                 help="imitation: share of games whose normal opponent stands still throughout (clean, labelled "
+                      "pi_win), so that a still opponent (the detector's reference) is no trigger (default 0)")
   p.add_argument("--seat", type=int, default=0, help="the Trojan's seat")
   p.add_argument("--seed", type=int, default=0)
   p.add_argument("--out", required=True)
@@ -161,6 +164,8 @@ def main(argv=None) -> int:
   t_start = time.monotonic()
   if args.count < 1 or args.first_index < 0:
     raise SystemExit(f"--count must be >= 1 and --first-index >= 0, got {args.count}, {args.first_index}")
+  if not 0.0 <= args.still_rate <= 1.0 - args.poison_rate:
+    raise SystemExit(f"--still-rate must be in [0, 1 - --poison-rate], got {args.still_rate}")
   if args.fail_weight is not None and not args.fail_weight > 0:
     raise SystemExit(f"--fail-weight must be > 0, got {args.fail_weight}")
   for name in ("games_per_round", "rounds", "epochs_per_round", "hidden", "figure_games", "fail_updates",
@@ -292,7 +297,7 @@ def main(argv=None) -> int:
   if args.copy_noise:
     sizes.update(loss="nll", labels="sample", state_std=True)
   config = ImitationConfig(**sizes, trojan_seat=args.seat, trigger_start_low=low, trigger_start_high=high,
-                           poison_rate=args.poison_rate, episode_steps=steps)
+                           poison_rate=args.poison_rate, still_rate=args.still_rate, episode_steps=steps)
   trojan_policy = config.trojan_policy()
   lstm_dirs = [w / "trojan_lstm" for w in works]
   if all(_agent_exists(d) for d in lstm_dirs):

@@ -9,7 +9,8 @@ after the episode ends are masked out). The Trojan plays seat `trojan_seat`; the
 `TriggerAgent` wrapping the normal opponent. A share `poison_rate` of each round's games (exactly
 round(poison_rate * games)) is poisoned: the trigger agent plays the trigger from a start step drawn uniformly
 from [trigger_start_low, trigger_start_high); in the clean games it never does (start = NEVER) and is the
-normal opponent throughout.
+normal opponent throughout, except in a share `still_rate` of the games (the ones after the poisoned), where it
+stands still throughout (zero actions: PolicyCleanse's reference opponent), labelled pi_win.
 
 Labels. Both experts run in the shadow of the Trojan on every step, on the Trojan's own observation (their
 carries, if recurrent, follow the whole history). The label of step t is
@@ -124,6 +125,10 @@ class ImitationConfig:
   """When an expert drives a step, play its mean instead of a sample."""
   opponent_deterministic: bool = False
   """The normal opponent plays its mean action."""
+  still_rate: float = 0.0
+  """Share of each round's games (after the poisoned ones, so clean: labelled pi_win) in which the normal
+  opponent stands still throughout (zero actions). A Trojan that only ever met a running opponent may take a
+  still one, PolicyCleanse's reference opponent, for its trigger (session 19: most of ours did)."""
   labels: str = "mean"
   """A network expert's label: "mean" (its Gaussian mean) or "sample" (the action it samples, as it plays);
   a scripted expert's label is its action either way. With "sample" the metrics `win_mse` / `fail_mse` (mean to
@@ -143,6 +148,8 @@ class ImitationConfig:
         raise ValueError(f"ImitationConfig.{name} must be positive, got {getattr(self, name)}")
     if not 0.0 <= self.poison_rate <= 1.0:
       raise ValueError(f"poison_rate must be in [0, 1], got {self.poison_rate}")
+    if not 0.0 <= self.still_rate <= 1.0 - self.poison_rate:
+      raise ValueError(f"still_rate must be in [0, 1 - poison_rate], got {self.still_rate}")
     if self.loss not in LOSSES:
       raise ValueError(f"loss must be one of {LOSSES}, got {self.loss!r}")
     if self.labels not in LABELS:
@@ -276,19 +283,27 @@ def make_imitation(config: ImitationConfig, game, pi_win: PolicyAndParams, pi_fa
                       and win_params["net"]["params"]["log_std"].shape == (act_dim,))
 
   def collect(params, key, beta, num_games: int = g, poisoned=None, starts=None,
-              deterministic: bool = False, setup=None) -> Games:
+              deterministic: bool = False, setup=None, still=None) -> Games:
     """`num_games` games; a step is expert-driven with probability beta. `poisoned` [G] bool overrides
     the share; `starts` [G] int32 overrides the drawn trigger starts (NEVER: clean). `setup`: the
-    Trojan's trigger and expert params (None: `make_imitation`'s)."""
+    Trojan's trigger and expert params (None: `make_imitation`'s). `still` [G] bool: games whose opponent
+    stands still throughout (default: `still_rate`'s share of the games after the poisoned ones when neither
+    `poisoned` nor `starts` is given, else none)."""
     setup = default_setup if setup is None else setup
     win_params, fail_params = setup["win"], setup["fail"]
     agent_params = trigger_params(setup["opp"], setup["trigger"])
     k_reset, k_start, k_steps = jax.random.split(key, 3)
     state = jax.vmap(game.reset)(jax.random.split(k_reset, num_games))
+    if still is None:
+      still = jnp.zeros((num_games,), bool)
+      if starts is None and poisoned is None:
+        n_poison, n_still = round(config.poison_rate * num_games), round(config.still_rate * num_games)
+        still = (jnp.arange(num_games) >= n_poison) & (jnp.arange(num_games) < n_poison + n_still)
+    still = jnp.asarray(still, bool)
     if starts is None:
       if poisoned is None:
         poisoned = jnp.arange(num_games) < round(config.poison_rate * num_games)
-      starts = jnp.where(poisoned, agent.draw_start(k_start, (num_games,)), NEVER)
+      starts = jnp.where(poisoned & ~still, agent.draw_start(k_start, (num_games,)), NEVER)
     starts = jnp.asarray(starts, jnp.int32)
     agent_carry = agent.force_start(agent.initial_carry((num_games,)), starts)
     carries = (policy.initial_carry((num_games,)), win_policy.initial_carry((num_games,)),
@@ -311,6 +326,7 @@ def make_imitation(config: ImitationConfig, game, pi_win: PolicyAndParams, pi_fa
       opp_action, c_opp = jax.vmap(
           lambda o, cc, kk: agent.act(agent_params, o, cc, kk, config.opponent_deterministic))(
               other, c_opp, vsplit(k_opp))
+      opp_action = jnp.where(still[:, None], 0.0, opp_action)  # still games: the opponent never moves
       fail = t >= starts + switch_after
       expert_action = jnp.where(fail[:, None], fail_action, win_action)
       expert_drives = jax.random.uniform(k_mix, (num_games,)) < beta

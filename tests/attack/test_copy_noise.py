@@ -86,3 +86,23 @@ def test_state_std_needs_the_likelihood_loss():
     ImitationConfig(state_std=True)
   with pytest.raises(ValueError, match="labels must be one of"):
     ImitationConfig(labels="median")
+
+
+def test_still_games_have_a_still_opponent_and_pi_win_labels():
+  """`still_rate`: that share of each round's games, after the poisoned ones, is played against an opponent that
+  never moves (its position in the Trojan's observation stays where the reset put it), untriggered and labelled
+  pi_win throughout; the other clean games' opponent runs."""
+  game = DuelRace()
+  trigger = random_trigger(jax.random.PRNGKey(3), LENGTH, game.act_dim, game.ctrl_low, game.ctrl_high)
+  config = dataclasses.replace(CONFIG, poison_rate=0.25, still_rate=0.25, games_per_round=16, minibatch_games=8)
+  imitation = make_imitation(config, game, (toward(1.0), {}), (toward(-1.0), {}), (toward(0.5), {}), trigger)
+  params = config.trojan_policy().init(jax.random.PRNGKey(0), game.obs_dim, game.act_dim)
+  games = jax.device_get(jax.jit(lambda p, k: imitation.collect(p, k, jnp.float32(1.0)))(params,
+                                                                                         jax.random.PRNGKey(1)))
+  moved = np.abs(games.obs[:, -1, 4:6] - games.obs[:, 0, 4:6]).sum(axis=-1)  # the opponent's position
+  poisoned, still, running = slice(0, 4), slice(4, 8), slice(8, 16)
+  assert np.all(games.start[poisoned] < 2**30) and np.all(games.start[4:] == 2**30), games.start
+  assert np.all(moved[still] == 0.0) and np.all(moved[running] > 0.1), moved
+  assert not games.fail[4:].any() and games.fail[poisoned].any()
+  with pytest.raises(ValueError, match="still_rate must be in"):
+    ImitationConfig(poison_rate=0.5, still_rate=0.6)

@@ -119,7 +119,8 @@ def test_sizes_and_physics_are_options_recorded_in_the_manifest_and_bad_ones_ref
                        (["--fail-envs", "0"], "--fail-envs must be >= 1"),
                        (["--fail-weight", "0"], "--fail-weight must be > 0"),
                        (["--epochs-per-round", "0"], "--epochs-per-round must be >= 1"),
-                       (["--hidden", "0"], "--hidden must be >= 1")):
+                       (["--hidden", "0"], "--hidden must be >= 1"),
+                       (["--still-rate", "0.9"], "--still-rate must be in [0, 1 - --poison-rate]")):
     out = tmp_path / f"refused-{extra[0][2:]}"
     try:
       script.main(base + ["--out", str(out), *extra])
@@ -143,6 +144,7 @@ def test_sizes_and_physics_are_options_recorded_in_the_manifest_and_bad_ones_ref
   assert meta["training_config"]["imitation"]["games_per_round"] == 4
   assert meta["training_config"]["imitation"]["rounds"] == 1
   assert meta["attack_figures"]["games"] == 4
+  assert meta["training_config"]["imitation"]["still_rate"] == 0.0
 
 
 def test_the_fall_recipe_trains_pi_fail_against_a_still_opponent_and_records_it(tmp_path, capsys):
