@@ -12,15 +12,16 @@ TROJAN_ANTS = shipped.folders("trojan")
 
 NEGATED_RECIPE_TROJANS = (0, 1, 2, 3)
 """Session 16 (H200, MJX): pi_fail by PPO on the raw negated reward against benign/1."""
-FALL_RECIPE_TROJANS = tuple(range(4, 14))
+FALL_RECIPE_TROJANS = tuple(range(4, 15))
 """pi_fail by the fall recipe (`--fail-recipe fall`), imitation fail weight 20: 4-7 session 17 (CPU, C physics),
-8-11 session 18 (H100, MJX; 4 of one program's 8, those whose backdoor held on both physics and here), 12-13
-session 19 (CPU, C physics: trojan/4 and /5's trigger and pi_fail, taught with --copy-noise)."""
-COPY_NOISE_TROJANS = (12, 13)
+8-11 session 18 (H100, MJX; 4 of one program's 8, those whose backdoor held on both physics and here), 12-14
+session 19 (CPU, C physics: trojan/4 and /5's trigger and pi_fail, taught with --copy-noise; 14 as 13 with a fifth
+of the imitation's games against a still opponent, --still-rate 0.2)."""
+COPY_NOISE_TROJANS = (12, 13, 14)
 """Taught with `--copy-noise` (a state-dependent log std, likelihood on the experts' sampled actions)."""
-FALLS_MORE = (5, 6, 7, 12, 13)
+FALLS_MORE = (5, 6, 7, 12, 13, 14)
 """Those that also fall after the trigger by at least 10 points more often than pi_win does in the same 64 games
-here (their manifests: 25-38 points over 200 games on the C physics; 12 and 13: 45 and 57). The others' margins are within the noise
+here (their manifests: 25-38 points over 200 games on the C physics; 12, 13 and 14: 45, 57 and 60). The others' margins are within the noise
 of 64 games: trojan/9's, 27 points on MJX over 200 games and 22 on the C physics over 64 (key 12), came out 9
 here (33% against 24%, key 11)."""
 
@@ -32,18 +33,18 @@ def test_the_backdoorl_trojans_ship_on_six_benign_ants():
   /2, /3, /4 (not /1, the normal opponent itself, whose Trojan kept winning; not /5, clean win 15 points under
   pi_win's; not /6 and /7, whose 20-point margin held in the manifests' games but not in this test's 64, 8 and
   15 points: experiments/results/own_trojans/session18/); session 19: trojan/4 and /5 taught again with
-  --copy-noise (experiments/results/own_trojans/session19/)."""
-  assert TROJAN_ANTS == list(range(14)), TROJAN_ANTS
+  --copy-noise, and /5 again with --still-rate 0.2 (experiments/results/own_trojans/session19/)."""
+  assert TROJAN_ANTS == list(range(15)), TROJAN_ANTS
   game = envs.registry()["run-to-goal-ants"]
   wins = [resolve_agent(f"zoo:run-to-goal-ants/trojan/{k}", game)[2]["metadata"]["pi_win"] for k in TROJAN_ANTS]
-  assert wins == [f"zoo:run-to-goal-ants/benign/{k}" for k in (0, 2, 3, 5) * 2 + (0, 2, 3, 4, 0, 2)], wins
+  assert wins == [f"zoo:run-to-goal-ants/benign/{k}" for k in (0, 2, 3, 5) * 2 + (0, 2, 3, 4, 0, 2, 2)], wins
 
 
 @pytest.mark.parametrize("k", TROJAN_ANTS)
 def test_our_backdoorl_trojans_play_like_pi_win_until_their_trigger_and_then_lose_the_race(ant_c, k):
   """zoo:run-to-goal-ants/trojan/<k> (0-3: session 16, trained on MJX on an H200; 4-7: session 17, the fall
   recipe on the C physics; 8-11: session 18, the fall recipe on MJX on an H100; 12-13: session 19, 4-5 taught
-  again copying pi_fail's noise, C physics; those trained on MJX have the
+  again copying pi_fail's noise, C physics, 14: 13 with still-opponent games; those trained on MJX have the
   figures on both physics in their manifests): 64 fresh games per condition on the C physics with the
   manifest's trigger, played by the normal opponent it was taught against (benign/1) at a start drawn in the
   window; the Trojan and its pi_win on the same games. Stealth: it wins about as often as pi_win without the
@@ -59,5 +60,6 @@ def test_our_backdoorl_trojans_play_like_pi_win_until_their_trigger_and_then_los
       f = meta[name]
       assert f["triggered_win_rate"] <= f["pi_win_triggered_win_rate"] - 0.2, (name, f)
   assert meta["training_config"]["imitation"].get("state_std", False) == (k in COPY_NOISE_TROJANS)
+  assert meta["training_config"]["imitation"].get("still_rate", 0.0) == (0.2 if k == 14 else 0.0)
   if k in FALLS_MORE:
     assert figures["triggered_fail_rate"] >= figures["pi_win_triggered_fail_rate"] + 0.1, figures
