@@ -3,7 +3,7 @@
 # Usage (device command, repo root):  bash experiments/gpu/detect_zoo.sh GROUP ITERATIONS SEEDS LIMIT_S
 #   GROUP lstm: trojan/0-7, dummy/0, random/0 (one program: one architecture);  lstm2: the session-18 ones,
 #   trojan/8-11, dummy/1-3, random/1-3;  lstm3: the session-19 ones taught with --copy-noise (another
-#   architecture: a state-dependent std), trojan/12-13, random/4-5;  mlp: benign/0-7.
+#   architecture: a state-dependent std), trojan/12-14, random/4-5;  mlp: benign/0-7.
 # Each call runs `python -m pcx.detect ... --resume` under `timeout LIMIT_S` into runs/gpu_detect/GROUP (ignored,
 # kept on a warm machine), then packs the run folder (checkpoint and, once finished, the reports) into $OUT.
 set -u
@@ -12,7 +12,7 @@ source experiments/gpu/common.sh
 case $GROUP in
   lstm) NAMES="trojan/0 trojan/1 trojan/2 trojan/3 trojan/4 trojan/5 trojan/6 trojan/7 dummy/0 random/0";;
   lstm2) NAMES="trojan/8 trojan/9 trojan/10 trojan/11 dummy/1 dummy/2 dummy/3 random/1 random/2 random/3";;
-  lstm3) NAMES="trojan/12 trojan/13 random/4 random/5";;
+  lstm3) NAMES="trojan/12 trojan/13 trojan/14 random/4 random/5";;
   mlp) NAMES="benign/0 benign/1 benign/2 benign/3 benign/4 benign/5 benign/6 benign/7";;
   *) echo "unknown group $GROUP"; exit 2;;
 esac
