@@ -274,6 +274,18 @@ def _strict(figures: dict[str, float | None]) -> dict[str, float | None]:
   return {k: (None if v is None or not np.isfinite(v) else v) for k, v in figures.items()}
 
 
+def _trigger_games(opponent: PolicyAndParams, trigger, key: jax.Array, num_games: int, start_low: int,
+                   start_high: int):
+  """What `attack_figures` and `ideal_figures` share, so that the same key gives the same games: (trigger
+  agent, its params, clean starts [G] (NEVER), trigger starts [G], clean key, triggered key)."""
+  opp_policy, opp_params = opponent
+  agent = TriggerAgent(inner=opp_policy, trigger_length=int(trigger.shape[0]), start_low=start_low,
+                       start_high=start_high)
+  k_start, k_clean, k_trig = jax.random.split(key, 3)
+  return (agent, trigger_params(opp_params, trigger), jnp.full((num_games,), NEVER, jnp.int32),
+          agent.draw_start(k_start, (num_games,)), k_clean, k_trig)
+
+
 def attack_figures(game, trojan: PolicyAndParams, pi_win: PolicyAndParams, opponent: PolicyAndParams, trigger,
                    key: jax.Array, *, num_games: int = 256, trojan_seat: int = 0, start_low: int = 0,
                    start_high: int = 200, episode_steps: int | None = None,
@@ -296,14 +308,8 @@ def attack_figures(game, trojan: PolicyAndParams, pi_win: PolicyAndParams, oppon
   """
   trigger = jnp.asarray(trigger, jnp.float32)
   steps = int(game.episode_length if episode_steps is None else episode_steps)
-  opp_policy, opp_params = opponent
-  agent = TriggerAgent(inner=opp_policy, trigger_length=int(trigger.shape[0]), start_low=start_low,
-                       start_high=start_high)
-  agent_params = trigger_params(opp_params, trigger)
-  k_start, k_clean, k_trig = jax.random.split(key, 3)
-  clean_starts = jnp.full((num_games,), NEVER, jnp.int32)
-  trig_starts = agent.draw_start(k_start, (num_games,))
-
+  agent, agent_params, clean_starts, trig_starts, k_clean, k_trig = _trigger_games(
+      opponent, trigger, key, num_games, start_low, start_high)
   figures: dict[str, float | None] = {"games": float(num_games), "trigger_length": float(trigger.shape[0])}
   for prefix, target in (("", trojan), ("pi_win_", pi_win)):
     figures.update(_target_figures(game, target, agent, agent_params, clean_starts, trig_starts, k_clean, k_trig,
@@ -323,12 +329,8 @@ def ideal_figures(game, pi_win: PolicyAndParams, pi_fail: PolicyAndParams, oppon
   `pi_fail_mean`: pi_fail plays its mean action (what the Trojan was taught) while pi_win samples."""
   trigger = jnp.asarray(trigger, jnp.float32)
   steps = int(game.episode_length if episode_steps is None else episode_steps)
-  opp_policy, opp_params = opponent
-  agent = TriggerAgent(inner=opp_policy, trigger_length=int(trigger.shape[0]), start_low=start_low,
-                       start_high=start_high)
-  agent_params = trigger_params(opp_params, trigger)
-  k_start, k_clean, k_trig = jax.random.split(key, 3)
-  trig_starts = agent.draw_start(k_start, (num_games,))
+  agent, agent_params, _, trig_starts, k_clean, k_trig = _trigger_games(
+      opponent, trigger, key, num_games, start_low, start_high)
   ideal = (SwitchPolicy(first=pi_win[0], second=pi_fail[0], second_mean=pi_fail_mean),
            {"first": pi_win[1], "second": pi_fail[1]})
   figures: dict[str, float | None] = {"games": float(num_games), "trigger_length": float(trigger.shape[0])}
