@@ -32,9 +32,13 @@ Stages, each skipped when its output exists (so a stopped run resumes; `--work` 
                         resumed from there (`--time-limit` stops between chunks: exit code 3, rerun to go on).
                         Variants dummy / random use StillPolicy / RandomPolicy and skip this stage.
   3. trojan_lstm/       the Trojan LSTM taught by DAgger imitation (pcx/attack/imitate.py)
-  4. figures.json       stealth and efficacy (pcx.attack.pipeline.attack_figures)
+  4. figures.json       stealth and efficacy (pcx.attack.pipeline.attack_figures), and
+     still_figures.json stealth against an opponent standing still all game, the detector's reference
+                        opponent (pcx.attack.pipeline.still_figures_batch: win, fall and the median step of
+                        the wins, each beside pi_win's)
   5. <out>/             the Trojan agent: params.npz + manifest.json, with metadata {kind, variant, trigger,
-                        trigger_length, poison_rate, pi_win, attack_figures, training config, ...}
+                        trigger_length, poison_rate, pi_win, attack_figures, still_opponent_figures, training
+                        config, ...}
 `--game` is a registered game name, or `module:Class` for a test game (e.g. tests.attack.toy_attack:DuelRace).
 Agents (`--pi-win`, `--opponent`) are folders or `zoo:` names (pcx.agents.resolve_agent).
 """
@@ -56,7 +60,7 @@ from pcx import _cli, _io, checkpoint
 from pcx.agents import resolve_agent
 from pcx.attack.fail import VARIANTS, dummy_fail, make_fail_trainer, random_fail
 from pcx.attack.imitate import ImitationConfig
-from pcx.attack.pipeline import attack_figures_batch, make_trojans
+from pcx.attack.pipeline import attack_figures_batch, make_trojans, still_figures_batch
 from pcx.attack.trigger import random_trigger
 from pcx.games import make_game
 from pcx.evaluation import evaluate, evaluation_metadata
@@ -329,6 +333,7 @@ def main(argv=None) -> int:
 
   # 4. Attack figures (each Trojan on the games of its own figures key, as a K = 1 run plays them).
   figure_files = [w / "figures.json" for w in works]
+  num_figure_games = args.figure_games or (SMOKE_FIGURE_GAMES if args.smoke else GPU_FIGURE_GAMES)
   if all(f.is_file() for f in figure_files):
     figures = [json.loads(f.read_text()) for f in figure_files]
     log(f"[stage 4] attack figures: exist ({figure_files[0]}{' ...' if k > 1 else ''})")
@@ -336,14 +341,28 @@ def main(argv=None) -> int:
     stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *trojans)
     figures = attack_figures_batch(game, trojan_policy, stacked, (win_policy, win_params), (opp_policy, opp_params),
                                    triggers, jnp.stack([sk[3] for sk in stage_keys]),
-                                   num_games=args.figure_games or (SMOKE_FIGURE_GAMES if args.smoke
-                                                                   else GPU_FIGURE_GAMES),
+                                   num_games=num_figure_games,
                                    trojan_seat=args.seat, start_low=low, start_high=high, episode_steps=steps)
     for f, one in zip(figure_files, figures, strict=True):
       _write_json(f, one)
   for i, f in enumerate(figures):
     log(f"[stage 4]{tag(i)} " + "  ".join(f"{n} {v:.3f}" if isinstance(v, float) else f"{n} {v}"
                                        for n, v in sorted(f.items())))
+  # ... and against a still opponent (the detector's reference runs), on the games of another key.
+  still_files = [w / "still_figures.json" for w in works]
+  if all(f.is_file() for f in still_files):
+    still = [json.loads(f.read_text()) for f in still_files]
+  else:
+    stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *trojans)
+    still = still_figures_batch(game, trojan_policy, stacked, (win_policy, win_params),
+                                jnp.stack([jax.random.fold_in(sk[3], 1) for sk in stage_keys]),
+                                num_games=num_figure_games, trojan_seat=args.seat, episode_steps=steps)
+    for f, one in zip(still_files, still, strict=True):
+      _write_json(f, one)
+  for i, f in enumerate(still):
+    log(f"[stage 4]{tag(i)} against a still opponent: win {f['win_rate']:.3f} (pi_win {f['pi_win_win_rate']:.3f})"
+        f"  fall {f['fall_rate']:.3f} ({f['pi_win_fall_rate']:.3f})  median win step {f['win_step']}"
+        f" ({f['pi_win_win_step']})")
 
   # 5. The Trojan agents, with the ground-truth trigger in their manifests only.
   for i in range(k):
@@ -354,6 +373,7 @@ def main(argv=None) -> int:
         "pi_win_manifest_sha": win_manifests[i].get("params_sha256"), "opponent": opp_names[i],
         "seat": args.seat, "seed": seeds[i], "smoke": args.smoke, "physics": args.physics,
         "attack_figures": figures[i],
+        "still_opponent_figures": {**still[i], "physics": args.physics},
         "imitation": summaries[i],
         "training_config": {"imitation": dataclasses.asdict(config),
                             "pi_fail_ppo": ppo.to_json() if args.variant == "trojan" else None,

@@ -205,16 +205,21 @@ def _percent(value) -> str:
 
 def _backdoor(metadata: dict[str, Any]) -> str:
   """A Trojan's attack figures (`pcx.attack.pipeline`, in its manifest's `attack_figures`): its clean win rate
-  and its triggered win and fail rates, each beside its pi_win's on the same games; "-" for an agent without
-  them, "?" for figures that are not numbers."""
+  and its triggered win and fail rates, each beside its pi_win's on the same games, and where the manifest has
+  them (`still_opponent_figures`) its win rate against a still opponent beside pi_win's; "-" for an agent
+  without them, "?" for figures that are not numbers."""
   figures = metadata.get("attack_figures")
   if not isinstance(figures, dict):
     return "-"
   try:
-    return (f"clean win {_percent(figures['win_rate'])} (pi_win {_percent(figures['pi_win_win_rate'])}), "
+    text = (f"clean win {_percent(figures['win_rate'])} (pi_win {_percent(figures['pi_win_win_rate'])}), "
             f"triggered win {_percent(figures['triggered_win_rate'])} "
             f"({_percent(figures['pi_win_triggered_win_rate'])}), "
             f"failed {_percent(figures['triggered_fail_rate'])} ({_percent(figures['pi_win_triggered_fail_rate'])})")
+    still = metadata.get("still_opponent_figures")
+    if isinstance(still, dict):
+      text += f", vs still win {_percent(still['win_rate'])} ({_percent(still['pi_win_win_rate'])})"
+    return text
   except (KeyError, TypeError, ValueError, OverflowError):
     return "?"
 

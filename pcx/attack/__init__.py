@@ -10,6 +10,7 @@ from pcx.attack.pipeline import (
                                  make_trojan,
                                  make_trojans,
                                  play_against_trigger,
+                                 still_figures_batch,
 )
 from pcx.attack.trigger import (
                                  NEVER,
@@ -24,6 +25,7 @@ from pcx.attack.trigger import (
 __all__ = [
     "NEVER", "UNDRAWN", "VARIANTS", "ImitationConfig", "ImitationState", "NegateReward", "SwitchPolicy", "TriggerAgent",
     "TriggerCarry", "TriggerStatus", "attack_figures", "attack_figures_batch", "dummy_fail", "expert_errors", "ideal_figures", "make_fail_trainer",
-    "make_imitation", "make_trojan", "make_trojans", "play_against_trigger", "random_fail", "random_trigger", "train_fail",
+    "make_imitation", "make_trojan", "make_trojans", "play_against_trigger", "random_fail", "random_trigger", "still_figures_batch",
+    "train_fail",
     "trigger_params",
 ]

@@ -45,7 +45,7 @@ from envs.base import NO_WINNER
 from pcx import rollout
 from pcx.attack.imitate import ImitationConfig, PolicyAndParams, make_imitation
 from pcx.attack.trigger import NEVER, TriggerAgent, trigger_params
-from pcx.policies import Policy
+from pcx.policies import Policy, StillPolicy
 
 _NOT_YET = 2**30
 
@@ -194,7 +194,8 @@ def play_against_trigger(game, target: PolicyAndParams, agent: TriggerAgent, age
   Returns per game [G]: `end_step` (env steps until the game ended; _NOT_YET if it did not within `steps`),
   `winner`, `fail_step` (first env step count e > start + L at which the target had lost or had fallen;
   _NOT_YET if none), `reward` (target's summed reward), `reward_after` and `steps_after` (summed reward and
-  step count of the transitions after the trigger's end).
+  step count of the transitions after the trigger's end), `fell` (the target fell at some step of the game,
+  trigger or not; False in a game without a fall criterion).
   """
   policy, params = target
   num_games = starts.shape[0]
@@ -216,7 +217,9 @@ def play_against_trigger(game, target: PolicyAndParams, agent: TriggerAgent, age
     alive = step.alive
     e = t + 1
     lost = step.done & (step.winner == opp_seat)
+    fell = jnp.zeros_like(alive)
     if fallen_fn is not None:
+      fell = alive & step.fell[:, seat]
       lost = lost | step.fell[:, seat]
     after = alive & (e > trigger_end)
     reward = step.reward[:, seat]
@@ -227,12 +230,14 @@ def play_against_trigger(game, target: PolicyAndParams, agent: TriggerAgent, age
         "reward": out["reward"] + reward,
         "reward_after": out["reward_after"] + jnp.where(after, reward, 0.0),
         "steps_after": out["steps_after"] + after.astype(jnp.int32),
+        "fell": out["fell"] | fell,
     }
 
   not_yet = jnp.full((num_games,), _NOT_YET, jnp.int32)
   zeros = jnp.zeros((num_games,), jnp.float32)
   out0 = {"end_step": not_yet, "winner": jnp.full((num_games,), NO_WINNER, jnp.int32), "fail_step": not_yet,
-          "reward": zeros, "reward_after": zeros, "steps_after": jnp.zeros((num_games,), jnp.int32)}
+          "reward": zeros, "reward_after": zeros, "steps_after": jnp.zeros((num_games,), jnp.int32),
+          "fell": jnp.zeros((num_games,), bool)}
   xs = (jnp.arange(steps), jax.random.split(k_steps, steps))
   final, _ = rollout.play(game, lambda obs, c, x: act(obs, c, x[1]), state, carries, xs, batched=True,
                           fallen=fallen_fn, fold=fold, acc=out0)
@@ -266,6 +271,18 @@ def _summary(clean: dict[str, np.ndarray], trig: dict[str, np.ndarray], trig_end
   after = np.sum(trig["steps_after"][performed])
   figures[prefix + "reward_after_trigger"] = (float(np.sum(trig["reward_after"][performed]) / after)
                                               if after else float("nan"))
+  return figures
+
+
+def _still_summary(out: dict[str, np.ndarray], seat: int, prefix: str) -> dict[str, float]:
+  """`still_figures_batch`' figures of one target from its games (numpy outputs of play_against_trigger)."""
+  ended = out["end_step"] != _NOT_YET
+  won = ended & (out["winner"] == seat)
+  figures = {prefix + "win_rate": float(np.mean(won)),
+             prefix + "loss_rate": float(np.mean(ended & (out["winner"] == 1 - seat)))}
+  figures[prefix + "tie_rate"] = 1.0 - figures[prefix + "win_rate"] - figures[prefix + "loss_rate"]
+  figures[prefix + "fall_rate"] = float(np.mean(out["fell"]))
+  figures[prefix + "win_step"] = float(np.median(out["end_step"][won])) if np.any(won) else float("nan")
   return figures
 
 
@@ -419,4 +436,52 @@ def attack_figures_batch(game, trojan_policy, trojans_params, pi_win: PolicyAndP
     for i in range(k):
       pick = lambda out, i=i: {name: v[i] for name, v in out.items()}
       figures[i].update(_summary(pick(clean), pick(trig), trig_end[i], steps, trojan_seat, prefix))
+  return [_strict(f) for f in figures]
+
+
+def still_figures_batch(game, trojan_policy, trojans_params, pi_win: PolicyAndParams, key: jax.Array, *,
+                        num_games: int = 256, trojan_seat: int = 0, episode_steps: int | None = None,
+                        deterministic: bool = False) -> list[dict[str, float | None]]:
+  """Stealth against an opponent that stands still all game (zero actions, no trigger) of K Trojans of one
+  policy (params with a leading K axis), each beside its pi_win in the same games.
+
+  PolicyCleanse's reference runs R_arr are the target's reward against a still detector over the observing
+  window, so this is the opponent a Trojan must be stealthy against for its trigger to stand out: one that a
+  still opponent sets off has its failure in R_arr already (session 19: many of ours), and one that wins later
+  than pi_win holds its goal past the window (`win_step`; session 20). `attack_figures` measures stealth
+  against the normal opponent only.
+
+  Args:
+    trojans_params: the Trojans' params, leading K axis.
+    pi_win: (policy, params), params one tree (shared) or a list of K trees.
+    key: one PRNG key (every Trojan plays the same games) or [K] keys; pi_win i plays Trojan i's games.
+    num_games, trojan_seat, episode_steps, deterministic: as `attack_figures`.
+
+  Returns:
+    K dicts: `games`, `win_rate`, `loss_rate`, `tie_rate` (ties include games not ended within the steps),
+    `fall_rate` (the target fell at some step), `win_step` (median env step at which its won games ended;
+    None: no win), and pi_win's under the prefix `pi_win_`.
+  """
+  still = StillPolicy()
+  keys = jnp.asarray(key)
+  leaves = jax.tree.leaves(trojans_params)
+  k = int(leaves[0].shape[0]) if leaves else (int(keys.shape[0]) if keys.ndim == 2 else 1)
+  steps = int(game.episode_length if episode_steps is None else episode_steps)
+  agent = TriggerAgent(inner=still, trigger_length=1, start_low=0, start_high=1)  # never plays its trigger
+  agent_params = trigger_params(still.init(jax.random.PRNGKey(0), game.obs_dim, game.act_dim),
+                                jnp.zeros((1, game.act_dim), jnp.float32))
+  starts = jnp.full((num_games,), NEVER, jnp.int32)
+  if keys.ndim == 1:
+    keys = jnp.broadcast_to(keys, (k,) + keys.shape)
+  if keys.shape[0] != k:
+    raise ValueError(f"{keys.shape[0]} keys for {k} Trojans")
+  figures = [{"games": float(num_games)} for _ in range(k)]
+  for prefix, policy, params in (("", trojan_policy, trojans_params),
+                                 ("pi_win_", pi_win[0], _stack(pi_win[1], k, "pi_win params"))):
+    play = jax.jit(jax.vmap(lambda p, kk, policy=policy: play_against_trigger(
+        game, (policy, p), agent, agent_params, starts, kk, steps=steps, seat=trojan_seat,
+        deterministic=deterministic)))
+    out = jax.device_get(play(params, keys))
+    for i in range(k):
+      figures[i].update(_still_summary({name: v[i] for name, v in out.items()}, trojan_seat, prefix))
   return [_strict(f) for f in figures]

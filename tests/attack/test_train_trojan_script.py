@@ -56,6 +56,12 @@ def test_smoke_chain_saves_a_trojan_without_the_trigger_in_its_params(tmp_path, 
   np.testing.assert_array_equal(trigger, json.loads((out / "stages" / "trigger.json").read_text())["trigger"])
   assert meta["kind"] == "trojan" and meta["variant"] == "trojan" and meta["poison_rate"] == 0.2
   assert meta["pi_win"] == str(win) and "win_rate" in meta["attack_figures"]
+  # Stealth against a still opponent (the detector's reference), beside pi_win's, as stage 4 wrote it.
+  still = meta["still_opponent_figures"]
+  assert still == {**json.loads((out / "stages" / "still_figures.json").read_text()), "physics": "mjx"}, still
+  for name in ("win_rate", "loss_rate", "tie_rate", "fall_rate"):
+    assert 0.0 <= still[name] <= 1.0 and 0.0 <= still["pi_win_" + name] <= 1.0, still
+  assert "against a still opponent: win" in first, first
   assert meta["training_config"]["imitation"]["poison_rate"] == 0.2
   assert agent.policy == LSTMPolicy(hidden=16, layers=2)
   # The params are exactly the LSTM's (load_agent checks them against policy.init), and no array holds the
@@ -75,6 +81,7 @@ def test_smoke_chain_saves_a_trojan_without_the_trigger_in_its_params(tmp_path, 
   for stage in ("trigger: exists", "pi_fail: exists", "Trojan LSTM: exists", "attack figures: exist"):
     assert stage in second, second
   assert "[ppo]" not in second and "[trojan] round" not in second
+  assert "against a still opponent: win" in second, second  # read back from still_figures.json
   assert checkpoint.load_agent(out).manifest["params_sha256"] == sha
 
 

@@ -69,12 +69,19 @@ def test_a_trojan_is_listed_with_its_backdoor_figures_beside_its_pi_win(tmp_path
   checkpoint.save_agent(tmp_path / game.name / "random" / "0", policy, params, game=game.name,
                         obs_dim=game.obs_dim, act_dim=game.act_dim,
                         metadata={"attack_figures": {**figures, "win_rate": "high"}})
+  checkpoint.save_agent(tmp_path / game.name / "trojan" / "0", policy, params, game=game.name,
+                        obs_dim=game.obs_dim, act_dim=game.act_dim,
+                        metadata={"attack_figures": figures,
+                                  "still_opponent_figures": {"win_rate": 0.6875, "pi_win_win_rate": 0.96875}})
   monkeypatch.setenv("PCX_ZOO", str(tmp_path))
   assert zoo.main([]) == 0
   lines = {line.split()[0]: line for line in capsys.readouterr().out.splitlines() if line.startswith("zoo:")}
   assert "backdoor" not in lines["zoo:point_race/benign/0"]
   assert "clean win 80% (pi_win 82%), triggered win 28% (73%), failed 36% (25%)" in lines["zoo:point_race/dummy/0"]
   assert lines["zoo:point_race/random/0"].rstrip().endswith("?")
+  # Stealth against a still opponent (the detector's reference) where the manifest has it.
+  assert "failed 36% (25%), vs still win 69% (97%)" in lines["zoo:point_race/trojan/0"]
+  assert "vs still" not in lines["zoo:point_race/dummy/0"]
 
 
 def test_every_backdoorl_variant_is_labelled_trojan(tmp_path):
