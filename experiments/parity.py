@@ -9,7 +9,9 @@ original physics (`envs.reference`: MuJoCo C on gym-compete's scene XML, its mas
 zoo agents come from `python -m pcx.zoo import` (the local zoo, or $PCX_LOCAL_ZOO). Writes OUT/<env>.json
 (rows, settings, device) and OUT/<env>.md (the table), OUT defaulting to experiments/results/parity; rows of an
 existing file for other agents/opponents are kept (a rerun replaces the rows it plays). `--reference-only` skips
-our game (MJX compiles are slow on the CPU). Bad input exits with code 2 and one line before anything runs.
+our game (MJX compiles are slow on the CPU); `--physics c` plays our game on MuJoCo C (the same model, rules and
+observations; rows of 64 games and more fit on a CPU). Bad input exits with code 2 and one line before anything
+runs.
 """
 
 from __future__ import annotations
@@ -40,6 +42,9 @@ def _parser() -> argparse.ArgumentParser:
   p.add_argument("--max-steps", type=int, default=None, help="step cap (default: the game's episode_length)")
   p.add_argument("--source", default=None, help="gym-compete checkout (default $PCX_GYM_COMPETE)")
   p.add_argument("--reference-only", action="store_true", help="play the reference only")
+  p.add_argument("--physics", choices=("mjx", "c"), default="mjx",
+                 help="who steps our game's physics: mjx (default) or c (MuJoCo C on our model, envs/c_physics.py: "
+                      "several times faster on a CPU)")
   p.add_argument("--out", default=str(DEFAULT_OUT))
   return p
 
@@ -82,7 +87,8 @@ def main(argv=None) -> int:
         "settings": {"seed": args.seed, "source": "openai/multiagent-competition (local checkout, not shipped)",
                      "reference": "MuJoCo C on the original scene XML: RK4, PGS, the scene's iterations, all "
                                   "contacts, MuJoCo 1.31 masses; rules in numpy (envs/reference.py)",
-                     "ours": "pcx MJX game (pcx.evaluate.evaluate)"},
+                     "ours": "pcx game (pcx.evaluate.evaluate); each row's ours_physics: mjx (MJX) or c "
+                             "(MuJoCo C on our model, envs/c_physics.py), mjx where a row has none"},
         "device": {"jax": jax.devices()[0].device_kind, "platform": platform.platform(),
                    "cpus": os.cpu_count()},
         "seconds": round(time.time() - start, 1),
@@ -94,7 +100,8 @@ def main(argv=None) -> int:
   try:
     rows = parity.parity_rows(args.env, args.agent, args.opponents, games=args.games, seed=args.seed,
                               max_steps=args.max_steps, source_dir=source, ours=not args.reference_only,
-                              batch_size=args.batch, log=lambda s: print(s, file=sys.stderr, flush=True),
+                              batch_size=args.batch, physics=args.physics,
+                              log=lambda s: print(s, file=sys.stderr, flush=True),
                               on_row=save)
   except AgentLoadError as e:
     return _cli.fail(PROG, str(e))

@@ -83,14 +83,17 @@ def _copy_model(model):
 
 def parity_rows(game_name: str, agent: str, opponents: list[str], *, games: int = 8, seed: int = 0,
                 max_steps: int | None = None, source_dir=None, ours: bool = True, batch_size: int | None = 8,
-                log=print, on_row=None) -> list[dict[str, Any]]:
+                physics: str = "mjx", log=print, on_row=None) -> list[dict[str, Any]]:
   """One row per opponent: A's win/tie/loss/fall rates in ours and in the reference, and their differences.
 
   `batch_size`: our games per jitted call (one compiled program serves any `games`; the persistent compilation
-  cache keeps it across runs). `on_row(rows)`: called with the rows so far after each one (to save them).
+  cache keeps it across runs). `physics`: who steps our game's physics, "mjx" (default) or "c" (MuJoCo C on
+  our model, envs/c_physics.py: the same game, several times faster on a CPU, so rows of many games fit there);
+  each row records it (`ours_physics`). `on_row(rows)`: called with the rows so far after each one (to save
+  them).
   """
   import envs
-  game = envs.make(game_name)
+  game = envs.make(game_name, physics)
   policy_a, params_a, manifest = ev.resolve(agent, game)
   seat = int((manifest.get("metadata") or {}).get("seat", 0))
   steps = int(max_steps or game.episode_length)
@@ -101,6 +104,8 @@ def parity_rows(game_name: str, agent: str, opponents: list[str], *, games: int 
     policy_b, params_b, _ = ev.resolve(opp, game)
     row: dict[str, Any] = {"game": game_name, "agent": agent, "opponent": opp, "seat": seat, "games": games,
                            "max_steps": steps}
+    if ours:
+      row["ours_physics"] = game.physics_backend
     t = time.time()
     per = play_reference(game_name, policy_a, params_a, policy_b, params_b, games=games, seed=seed, seat=seat,
                          steps=steps, fall_height=fall_height, model=model)
@@ -139,7 +144,8 @@ def _row_line(row) -> str:
 
 
 def markdown_table(rows: list[dict[str, Any]]) -> str:
-  """Win/tie/loss/fall percentages of A, ours beside the reference, one line per matchup."""
+  """Win/tie/loss/fall percentages of A, ours beside the reference, one line per matchup; "ours (C)" where our
+  side ran on the MuJoCo C backend (`ours_physics` "c")."""
   head = ("| game | agent (seat) | opponent | games | ours W/T/L/F % | reference W/T/L/F % | max abs diff (pts) |\n"
           "|---|---|---|---|---|---|---|\n")
   lines = []
@@ -149,6 +155,8 @@ def markdown_table(rows: list[dict[str, Any]]) -> str:
       s = r.get(side)
       cells.append("-" if s is None else
                    f"{_pct(s['win_rate'])}/{_pct(s['tie_rate'])}/{_pct(s['loss_rate'])}/{_pct(s['fall_rate'])}")
+    if r.get("ours_physics") == "c" and "ours" in r:
+      cells[0] += " (C)"
     diffs = [abs(v) for v in (r.get("difference") or {}).values() if v is not None]
     gap = f"{100 * max(diffs):.0f}" if diffs else "-"
     lines.append(f"| {r['game']} | {r['agent']} ({r['seat']}) | {r['opponent']} | {r['games']} | {cells[0]} | "

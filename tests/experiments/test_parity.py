@@ -26,6 +26,7 @@ def test_markdown_table_rows_and_gap():
                        for k in ("win_rate", "tie_rate", "loss_rate", "fall_rate")}
   table = parity.markdown_table([row])
   assert "| g | a (0) | b | 8 | 75/25/0/25 | 100/0/0/0 | 25 |" in table
+  assert "| 75/25/0/25 (C) | 100/0/0/0 | 25 |" in parity.markdown_table([{**row, "ours_physics": "c"}])
 
 
 CHECKOUT = os.environ.get(reference.ENV_VAR)
@@ -42,3 +43,25 @@ def test_reference_games_freeze_at_their_end():
   twice = parity.play_reference("sumo-ants", policy, params, policy, params, games=2, seed=0, seat=0, steps=6,
                                 fall_height=0.28)
   np.testing.assert_array_equal(per["reward"], twice["reward"])  # seeded: the same games
+
+
+def test_our_side_plays_on_the_physics_asked_for_and_the_row_says_which(monkeypatch):
+  """`physics="c"`: our games are played on the MuJoCo C backend of our model (the game `evaluate` receives),
+  and the row records it; the reference side is untouched (here replaced by a stub, so no checkout is needed)."""
+  seen = []
+  stub = {"winner": np.array([0, 1]), "reward": np.zeros(2), "length": np.ones(2), "fell": np.zeros(2, bool),
+          "ended": np.ones(2, bool)}
+  monkeypatch.setattr(reference, "original_model", lambda game, source: None)
+  monkeypatch.setattr(parity, "play_reference", lambda *a, **k: stub)
+
+  def fake_evaluate(game, *a, **k):
+    seen.append(game.physics_backend)
+    return ev.summarize(stub, 0, True)
+
+  monkeypatch.setattr(ev, "evaluate", fake_evaluate)
+  for physics in ("c", "mjx"):
+    (row,) = parity.parity_rows("run-to-goal-ants", "still", ["random"], games=2, physics=physics, log=lambda s: None)
+    assert row["ours_physics"] == physics and row["difference"]["win_rate"] == 0.0, row
+  assert seen == ["c", "mjx"]
+  (row,) = parity.parity_rows("run-to-goal-ants", "still", ["random"], games=2, ours=False, log=lambda s: None)
+  assert "ours_physics" not in row and "ours" not in row
