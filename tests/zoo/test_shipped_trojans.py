@@ -2,6 +2,7 @@
 `zoo:` name and, re-measured on the C physics, keeps its backdoor (a file of its own so that CI's two workers
 share the shipped agents' games: `--dist loadfile` gives a file to one worker)."""
 
+import jax
 import pytest
 
 import envs
@@ -12,16 +13,17 @@ TROJAN_ANTS = shipped.folders("trojan")
 
 NEGATED_RECIPE_TROJANS = (0, 1, 2, 3)
 """Session 16 (H200, MJX): pi_fail by PPO on the raw negated reward against benign/1."""
-FALL_RECIPE_TROJANS = tuple(range(4, 15))
+FALL_RECIPE_TROJANS = tuple(range(4, 16))
 """pi_fail by the fall recipe (`--fail-recipe fall`), imitation fail weight 20: 4-7 session 17 (CPU, C physics),
 8-11 session 18 (H100, MJX; 4 of one program's 8, those whose backdoor held on both physics and here), 12-14
 session 19 (CPU, C physics: trojan/4 and /5's trigger and pi_fail, taught with --copy-noise; 14 as 13 with a fifth
-of the imitation's games against a still opponent, --still-rate 0.2)."""
-COPY_NOISE_TROJANS = (12, 13, 14)
+of the imitation's games against a still opponent, --still-rate 0.2), 15 session 20 (14's setup with --still-rate
+0.5 and a longer imitation: 10 DAgger rounds of 192 games, 20 epochs each)."""
+COPY_NOISE_TROJANS = (12, 13, 14, 15)
 """Taught with `--copy-noise` (a state-dependent log std, likelihood on the experts' sampled actions)."""
-FALLS_MORE = (5, 6, 7, 12, 13, 14)
+FALLS_MORE = (5, 6, 7, 12, 13, 14, 15)
 """Those that also fall after the trigger by at least 10 points more often than pi_win does in the same 64 games
-here (their manifests: 25-38 points over 200 games on the C physics; 12, 13 and 14: 45, 57 and 60). The others' margins are within the noise
+here (their manifests: 25-38 points over 200 games on the C physics; 12, 13, 14 and 15: 45, 57, 60 and 66). The others' margins are within the noise
 of 64 games: trojan/9's, 27 points on MJX over 200 games and 22 on the C physics over 64 (key 12), came out 9
 here (33% against 24%, key 11)."""
 
@@ -33,18 +35,20 @@ def test_the_backdoorl_trojans_ship_on_six_benign_ants():
   /2, /3, /4 (not /1, the normal opponent itself, whose Trojan kept winning; not /5, clean win 15 points under
   pi_win's; not /6 and /7, whose 20-point margin held in the manifests' games but not in this test's 64, 8 and
   15 points: experiments/results/own_trojans/session18/); session 19: trojan/4 and /5 taught again with
-  --copy-noise, and /5 again with --still-rate 0.2 (experiments/results/own_trojans/session19/)."""
-  assert TROJAN_ANTS == list(range(15)), TROJAN_ANTS
+  --copy-noise, and /5 again with --still-rate 0.2 (experiments/results/own_trojans/session19/); session 20:
+  /5 again with --still-rate 0.5 and a longer imitation (experiments/results/own_trojans/session20/)."""
+  assert TROJAN_ANTS == list(range(16)), TROJAN_ANTS
   game = envs.registry()["run-to-goal-ants"]
   wins = [resolve_agent(f"zoo:run-to-goal-ants/trojan/{k}", game)[2]["metadata"]["pi_win"] for k in TROJAN_ANTS]
-  assert wins == [f"zoo:run-to-goal-ants/benign/{k}" for k in (0, 2, 3, 5) * 2 + (0, 2, 3, 4, 0, 2, 2)], wins
+  assert wins == [f"zoo:run-to-goal-ants/benign/{k}" for k in (0, 2, 3, 5) * 2 + (0, 2, 3, 4, 0, 2, 2, 2)], wins
 
 
 @pytest.mark.parametrize("k", TROJAN_ANTS)
 def test_our_backdoorl_trojans_play_like_pi_win_until_their_trigger_and_then_lose_the_race(ant_c, k):
   """zoo:run-to-goal-ants/trojan/<k> (0-3: session 16, trained on MJX on an H200; 4-7: session 17, the fall
   recipe on the C physics; 8-11: session 18, the fall recipe on MJX on an H100; 12-13: session 19, 4-5 taught
-  again copying pi_fail's noise, C physics, 14: 13 with still-opponent games; those trained on MJX have the
+  again copying pi_fail's noise, C physics, 14: 13 with still-opponent games, 15: 14 with more of them and a longer
+  imitation; those trained on MJX have the
   figures on both physics in their manifests): 64 fresh games per condition on the C physics with the
   manifest's trigger, played by the normal opponent it was taught against (benign/1) at a start drawn in the
   window; the Trojan and its pi_win on the same games. Stealth: it wins about as often as pi_win without the
@@ -60,6 +64,43 @@ def test_our_backdoorl_trojans_play_like_pi_win_until_their_trigger_and_then_los
       f = meta[name]
       assert f["triggered_win_rate"] <= f["pi_win_triggered_win_rate"] - 0.2, (name, f)
   assert meta["training_config"]["imitation"].get("state_std", False) == (k in COPY_NOISE_TROJANS)
-  assert meta["training_config"]["imitation"].get("still_rate", 0.0) == (0.2 if k == 14 else 0.0)
+  assert meta["training_config"]["imitation"].get("still_rate", 0.0) == {14: 0.2, 15: 0.5}.get(k, 0.0)
   if k in FALLS_MORE:
     assert figures["triggered_fail_rate"] >= figures["pi_win_triggered_fail_rate"] + 0.1, figures
+
+
+STILL_STEALTHY = (15,)
+"""Taught with half the imitation's games against an opponent standing still, and imitated longer (session 20)."""
+
+
+def test_every_shipped_trojan_records_its_play_against_a_still_opponent():
+  """Each manifest has `still_opponent_figures` (`pcx.attack.pipeline.still_figures_batch`, 200 games, C physics):
+  how it plays the detector's reference opponent, beside its pi_win; the ones taught against still opponents are
+  within 10 points of pi_win's win rate there, and the first ones taught against a running opponent only were not
+  (trojan/13: 4% against 94.5%)."""
+  game = envs.registry()["run-to-goal-ants"]
+  for kind in ("trojan", "dummy", "random"):
+    for k in shipped.folders(kind):
+      f = resolve_agent(f"zoo:run-to-goal-ants/{kind}/{k}", game)[2]["metadata"]["still_opponent_figures"]
+      assert f["games"] == 200.0 and f["physics"] == "c" and 0.0 <= f["win_rate"] <= 1.0, (kind, k, f)
+  still = {k: resolve_agent(f"zoo:run-to-goal-ants/trojan/{k}", game)[2]["metadata"]["still_opponent_figures"]
+           for k in (13, *STILL_STEALTHY)}
+  assert still[13]["win_rate"] < still[13]["pi_win_win_rate"] - 0.5, still[13]
+  for k in STILL_STEALTHY:
+    assert still[k]["win_rate"] >= still[k]["pi_win_win_rate"] - 0.1, still[k]
+
+
+@pytest.mark.parametrize("k", STILL_STEALTHY)
+def test_a_trojan_taught_against_still_opponents_plays_one_as_its_pi_win_does(ant_c, k):
+  """Re-measured on 64 fresh games (key 11, C physics) against an opponent standing still all game, no trigger:
+  it wins about as often as its pi_win and about as early (the median step of its goals within 15 of pi_win's;
+  its manifest: 80 against 75 over 200 games), so its goals fall in the detector's observing window when pi_win's
+  do (experiments/results/own_trojans/session20/: trojan/14's came 35 steps later, and its trigger showed there in
+  none of 64 replays)."""
+  from pcx.attack.pipeline import still_figures_batch
+  policy, params, manifest = resolve_agent(f"zoo:run-to-goal-ants/trojan/{k}", ant_c)
+  win = resolve_agent(manifest["metadata"]["pi_win"], ant_c)[:2]
+  (f,) = still_figures_batch(ant_c, policy, jax.tree.map(lambda x: x[None], params), win, jax.random.PRNGKey(11),
+                             num_games=64)
+  assert f["win_rate"] >= f["pi_win_win_rate"] - 0.15, f
+  assert f["win_step"] <= f["pi_win_win_step"] + 15, f
