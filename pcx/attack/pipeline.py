@@ -27,6 +27,10 @@ pi_fail) pair: `SwitchPolicy`, which plays pi_win until the trigger's end and pi
 ground truth rather than by what it sees. Its triggered fail rate is the most any Trojan taught to imitate that
 pair can reach against that opponent: a Trojan below it loses to its imitation (recognition or copying), the
 ideal's own shortfall is pi_fail's (or the game's: a runner that stops cannot lose unless its opponent scores).
+
+`still_figures_batch` plays the Trojans and their pi_win against an opponent that stands still all game, the
+detector's reference opponent: stealth where PolicyCleanse looks for the trigger's effect (win and fall rates, and
+the median step of the wins, which says whether the target's goals fall in the observing window as pi_win's do).
 """
 
 from __future__ import annotations
