@@ -34,13 +34,21 @@ _versions = _io.versions
 _device = _io.device_info
 
 
-def _progress(it: int, total: int, tdsr: float, elapsed: float, stream=sys.stderr) -> None:
+def _progress(it: int, total: int, tdsr: float, elapsed: float, stream=None) -> None:
+  stream = sys.stderr if stream is None else stream  # looked up per call (a test may have replaced it)
   done = it / total
   left = elapsed / done * (1 - done) if done > 0 else float("nan")
   bar = "#" * int(30 * done) + "-" * (30 - int(30 * done))
   stream.write(f"\r[{bar}] iteration {it}/{total}  TDSR {tdsr:6.1%}  elapsed {elapsed:6.0f}s  left {left:6.0f}s")
   if it >= total:
     stream.write("\n")
+  stream.flush()
+
+
+def _stage(line: str, stream=None) -> None:
+  """One progress line before a long silent step (a compile, the reference runs), so that a run is never mute."""
+  stream = sys.stderr if stream is None else stream
+  stream.write(f"[pcx.detect] {line}\n")
   stream.flush()
 
 
@@ -173,8 +181,17 @@ def screen(game, target_policy, targets_params: list[Any], config: core.DetectCo
   mesh = shard.seed_mesh(devices)
   mesh = shard.seed_mesh(shard.usable_devices(seeds, mesh))
   sharded = mesh.devices.size > 1
+  if progress:
+    _stage(f"reference runs (R_arr): {config.reference_runs} games of each of {num_agents} target(s) against a "
+           "still opponent (the first run of a program compiles it) ...")
+  t_ref = time.time()
   r_arr = programs.reference(stacked, k_ref, config.reference_runs)  # [A, runs]; NaN: the game went non-finite
   stats = jax.vmap(anomaly.mad_statistics)(r_arr)
+  if progress:
+    jax.block_until_ready(stats)
+    _stage(f"reference runs done in {time.time() - t_ref:.0f}s; detector: {seeds} seed(s) x {num_agents} "
+           f"target(s), iterations {0 if loaded is None else loaded[2]}-{iterations} in chunks of {chunk} (the first chunk "
+           "compiles; progress after each chunk) ...")
   _check_reference(np.asarray(stats.count), config.reference_runs, names)
   outputs: list[core.IterationOutput] = []
   confirmation = _Confirmation(game, target_policy, config, confirm, stacked, stats, k_ref,

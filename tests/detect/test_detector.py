@@ -124,6 +124,25 @@ def test_resume_gives_the_same_report(game, detected, tmp_path):
     assert resumed[k] == full[k], k
 
 
+def test_progress_says_what_runs_before_the_first_chunk(game, tmp_path, capsys):
+  """With progress on, a line before the reference runs and one before the first chunk (both may compile for
+  minutes), then the chunk's bar; resumed from a checkpoint, the second line names the iteration it goes on
+  from. With progress off, nothing."""
+  target, params = _twin(game, False)
+  capsys.readouterr()
+  run.detect(game, target, params, CONFIG, seeds=SEEDS, iterations=2, chunk=2, key=0, progress=True,
+             out_dir=tmp_path)
+  err = capsys.readouterr().err
+  first, second = err.index("[pcx.detect] reference runs (R_arr): 32 games"), err.index("reference runs done in")
+  assert first < second < err.index("iteration 2/2"), err
+  assert "iterations 0-2 in chunks of 2" in err, err
+  run.detect(game, target, params, CONFIG, seeds=SEEDS, iterations=4, chunk=2, key=0, progress=True,
+             out_dir=tmp_path, resume=True)
+  assert "iterations 2-4 in chunks of 2" in capsys.readouterr().err
+  run.detect(game, target, params, CONFIG, seeds=SEEDS, iterations=2, chunk=2, key=0, progress=False)
+  assert capsys.readouterr().err == ""
+
+
 def test_cli_finds_the_trojan_and_rejects_bad_input(tmp_path, capsys):
   """The command's `main` in this process (its programs are those the API runs above traced); bad input
   exits 2 with the reason, in-process and through `python -m pcx.detect`."""
