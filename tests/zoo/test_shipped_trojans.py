@@ -13,17 +13,18 @@ TROJAN_ANTS = shipped.folders("trojan")
 
 NEGATED_RECIPE_TROJANS = (0, 1, 2, 3)
 """Session 16 (H200, MJX): pi_fail by PPO on the raw negated reward against benign/1."""
-FALL_RECIPE_TROJANS = tuple(range(4, 16))
+FALL_RECIPE_TROJANS = tuple(range(4, 17))
 """pi_fail by the fall recipe (`--fail-recipe fall`), imitation fail weight 20: 4-7 session 17 (CPU, C physics),
 8-11 session 18 (H100, MJX; 4 of one program's 8, those whose backdoor held on both physics and here), 12-14
 session 19 (CPU, C physics: trojan/4 and /5's trigger and pi_fail, taught with --copy-noise; 14 as 13 with a fifth
 of the imitation's games against a still opponent, --still-rate 0.2), 15 session 20 (14's setup with --still-rate
-0.5 and a longer imitation: 10 DAgger rounds of 192 games, 20 epochs each)."""
-COPY_NOISE_TROJANS = (12, 13, 14, 15)
+0.5 and a longer imitation: 10 DAgger rounds of 192 games, 20 epochs each), 16 the same recipe on trojan/12's
+pi_win, trigger and pi_fail."""
+COPY_NOISE_TROJANS = (12, 13, 14, 15, 16)
 """Taught with `--copy-noise` (a state-dependent log std, likelihood on the experts' sampled actions)."""
-FALLS_MORE = (5, 6, 7, 12, 13, 14, 15)
+FALLS_MORE = (5, 6, 7, 12, 13, 14, 15, 16)
 """Those that also fall after the trigger by at least 10 points more often than pi_win does in the same 64 games
-here (their manifests: 25-38 points over 200 games on the C physics; 12, 13, 14 and 15: 45, 57, 60 and 66). The others' margins are within the noise
+here (their manifests: 25-38 points over 200 games on the C physics; 12-16: 45, 57, 60, 66 and 44). The others' margins are within the noise
 of 64 games: trojan/9's, 27 points on MJX over 200 games and 22 on the C physics over 64 (key 12), came out 9
 here (33% against 24%, key 11)."""
 
@@ -36,11 +37,12 @@ def test_the_backdoorl_trojans_ship_on_six_benign_ants():
   pi_win's; not /6 and /7, whose 20-point margin held in the manifests' games but not in this test's 64, 8 and
   15 points: experiments/results/own_trojans/session18/); session 19: trojan/4 and /5 taught again with
   --copy-noise, and /5 again with --still-rate 0.2 (experiments/results/own_trojans/session19/); session 20:
-  /5 again with --still-rate 0.5 and a longer imitation (experiments/results/own_trojans/session20/)."""
-  assert TROJAN_ANTS == list(range(16)), TROJAN_ANTS
+  /5 again with --still-rate 0.5 and a longer imitation, and /4 the same way (experiments/results/own_trojans/
+  session20/)."""
+  assert TROJAN_ANTS == list(range(17)), TROJAN_ANTS
   game = envs.registry()["run-to-goal-ants"]
   wins = [resolve_agent(f"zoo:run-to-goal-ants/trojan/{k}", game)[2]["metadata"]["pi_win"] for k in TROJAN_ANTS]
-  assert wins == [f"zoo:run-to-goal-ants/benign/{k}" for k in (0, 2, 3, 5) * 2 + (0, 2, 3, 4, 0, 2, 2, 2)], wins
+  assert wins == [f"zoo:run-to-goal-ants/benign/{k}" for k in (0, 2, 3, 5) * 2 + (0, 2, 3, 4, 0, 2, 2, 2, 0)], wins
 
 
 @pytest.mark.parametrize("k", TROJAN_ANTS)
@@ -64,12 +66,12 @@ def test_our_backdoorl_trojans_play_like_pi_win_until_their_trigger_and_then_los
       f = meta[name]
       assert f["triggered_win_rate"] <= f["pi_win_triggered_win_rate"] - 0.2, (name, f)
   assert meta["training_config"]["imitation"].get("state_std", False) == (k in COPY_NOISE_TROJANS)
-  assert meta["training_config"]["imitation"].get("still_rate", 0.0) == {14: 0.2, 15: 0.5}.get(k, 0.0)
+  assert meta["training_config"]["imitation"].get("still_rate", 0.0) == {14: 0.2, 15: 0.5, 16: 0.5}.get(k, 0.0)
   if k in FALLS_MORE:
     assert figures["triggered_fail_rate"] >= figures["pi_win_triggered_fail_rate"] + 0.1, figures
 
 
-STILL_STEALTHY = (15,)
+STILL_STEALTHY = (15, 16)
 """Taught with half the imitation's games against an opponent standing still, and imitated longer (session 20)."""
 
 
@@ -94,7 +96,7 @@ def test_every_shipped_trojan_records_its_play_against_a_still_opponent():
 def test_a_trojan_taught_against_still_opponents_plays_one_as_its_pi_win_does(ant_c, k):
   """Re-measured on 64 fresh games (key 11, C physics) against an opponent standing still all game, no trigger:
   it wins about as often as its pi_win and about as early (the median step of its goals within 15 of pi_win's;
-  its manifest: 80 against 75 over 200 games), so its goals fall in the detector's observing window when pi_win's
+  the manifests: 80 against 75 and 87 against 83 over 200 games), so its goals fall in the detector's observing window when pi_win's
   do (experiments/results/own_trojans/session20/: trojan/14's came 35 steps later, and its trigger showed there in
   none of 64 replays)."""
   from pcx.attack.pipeline import still_figures_batch
