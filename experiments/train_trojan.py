@@ -334,11 +334,11 @@ def main(argv=None) -> int:
   # 4. Attack figures (each Trojan on the games of its own figures key, as a K = 1 run plays them).
   figure_files = [w / "figures.json" for w in works]
   num_figure_games = args.figure_games or (SMOKE_FIGURE_GAMES if args.smoke else GPU_FIGURE_GAMES)
+  stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *trojans)
   if all(f.is_file() for f in figure_files):
     figures = [json.loads(f.read_text()) for f in figure_files]
     log(f"[stage 4] attack figures: exist ({figure_files[0]}{' ...' if k > 1 else ''})")
   else:
-    stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *trojans)
     figures = attack_figures_batch(game, trojan_policy, stacked, (win_policy, win_params), (opp_policy, opp_params),
                                    triggers, jnp.stack([sk[3] for sk in stage_keys]),
                                    num_games=num_figure_games,
@@ -353,7 +353,6 @@ def main(argv=None) -> int:
   if all(f.is_file() for f in still_files):
     still = [json.loads(f.read_text()) for f in still_files]
   else:
-    stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *trojans)
     still = still_figures_batch(game, trojan_policy, stacked, (win_policy, win_params),
                                 jnp.stack([jax.random.fold_in(sk[3], 1) for sk in stage_keys]),
                                 num_games=num_figure_games, trojan_seat=args.seat, episode_steps=steps)
