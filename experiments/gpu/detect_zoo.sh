@@ -12,7 +12,7 @@ source experiments/gpu/common.sh
 case $GROUP in
   lstm) NAMES="trojan/0 trojan/1 trojan/2 trojan/3 trojan/4 trojan/5 trojan/6 trojan/7 dummy/0 random/0";;
   lstm2) NAMES="trojan/8 trojan/9 trojan/10 trojan/11 dummy/1 dummy/2 dummy/3 random/1 random/2 random/3";;
-  lstm3) NAMES="trojan/12 trojan/13 trojan/14 trojan/15 random/4 random/5";;
+  lstm3) NAMES="trojan/12 trojan/13 trojan/14 trojan/15 trojan/16 random/4 random/5";;
   mlp) NAMES="benign/0 benign/1 benign/2 benign/3 benign/4 benign/5 benign/6 benign/7";;
   *) echo "unknown group $GROUP"; exit 2;;
 esac
