@@ -69,7 +69,8 @@ def main(argv=None):
     game = envs.make(name)
     entry = {"candidate_pairs": int(game.mj_model.npair), "timestep": float(game.mj_model.opt.timestep),
              "integrator": int(game.mj_model.opt.integrator), "solver_iterations": int(game.mj_model.opt.iterations),
-             "ls_iterations": int(game.mj_model.opt.ls_iterations), "mjx": [], "mujoco_c": None}
+             "ls_iterations": int(game.mj_model.opt.ls_iterations),  # the MJCF's, MuJoCo C's
+             "mjx_ls_iterations": int(game.model.opt.ls_iterations), "mjx": [], "mujoco_c": None}
     c = c_throughput(game, args.c_batch, args.steps, threads)  # first: seconds, and the ratio needs it
     entry["mujoco_c"] = c
     print(f"{name:28s} MuJoCo C {threads} threads: {c['physics_steps_per_s'] / 1e6:7.3f}M physics steps/s", flush=True)

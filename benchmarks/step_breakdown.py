@@ -5,12 +5,15 @@ variant is the whole env step (5 physics steps, contact forces, the finite guard
 one thing changed or removed, timed the same way (a jitted `lax.scan` of the vmapped step under uniform random
 actions, median of `--reps`):
 
-- `full`: the game's step as it ships.
+- `full`: the game's step as it ships (MJX line search 4, `envs.base.MJX_LS_ITERATIONS`; `newton4/ls8` is the
+  step before that change).
 - `physics`: the 5 physics steps alone (`mjx.step`), no contact forces, guard, observation or reward.
 - `physics+rne`: the above plus `mjx.rne_postconstraint` (the contact forces the observation reads).
 - `no_guard`: the full step without the finite guard's `where` over the whole `Data`.
 - `no_rne`: the full step without `rne_postconstraint` (cfrc_ext left zero: not faithful, a cost figure).
 - `newton<I>/ls<L>`: the full step with the solver's iterations / line-search iterations changed.
+- `cg<I>/ls<L>`: the full step on the conjugate-gradient solver (no Cholesky of the Hessian per iteration).
+- `elliptic`: elliptic friction cones (3 constraint rows per condim-3 contact where the pyramid has 4).
 - `no_eulerdamp`: Euler without the implicit joint damping (one factorisation fewer per physics step).
 - `no_contacts`: the full step with every collision pair removed (the cost of collisions and their rows).
 - `unroll5`: the 5 physics steps unrolled in the trace instead of a loop.
@@ -37,6 +40,7 @@ import jax.numpy as jnp
 import mujoco
 
 import envs
+from envs.base import put_mjx_model
 from pcx import _io
 from pcx._io import device_info
 from pcx.throughput import frame_skip, time_random_rollout
@@ -49,22 +53,24 @@ with open(os.devnull, "w") as _null:  # mujoco-mjx prints "Failed to import warp
     sys.stdout = _stdout
 
 
-def with_model(game, mj_model):
-  """A copy of `game` that steps `mj_model` (same bodies and indices; options or pairs changed)."""
+def with_model(game, mj_model, exact: bool = False):
+  """A copy of `game` that steps `mj_model` (same bodies and indices; options or pairs changed), on the games'
+  MJX settings (`envs.base.put_mjx_model`) or, `exact`, on the model's own options as they are."""
   g = copy.copy(game)
   g.mj_model = mj_model
-  g.model = mjx.put_model(mj_model)
+  g.model = mjx.put_model(mj_model) if exact else put_mjx_model(mj_model)
   return g
 
 
 def with_options(game, **opt):
+  """A variant with solver options set; iteration counts given here are taken as they are."""
   m = mujoco.MjModel.from_xml_string(game.xml)
   for k, v in opt.items():
     if k == "disable":
       m.opt.disableflags |= int(v)
     else:
       setattr(m.opt, k, v)
-  return with_model(game, m)
+  return with_model(game, m, exact="ls_iterations" in opt)
 
 
 def without_pairs(game):
@@ -76,7 +82,7 @@ def without_pairs(game):
 
 def step_fn(game, variant: str):
   """(state, actions[2, act]) -> state for one env of `game` under `variant`."""
-  if variant in ("full", "no_eulerdamp", "no_contacts") or variant.startswith(("newton", "latency")):
+  if variant in ("full", "no_eulerdamp", "no_contacts", "elliptic") or variant.startswith(("newton", "cg", "latency")):
     return game.step
 
   def physics(data, ctrl, rne: bool, unroll: bool):
@@ -129,6 +135,12 @@ def variants_of(game, names, latency_batch):
     if v.startswith("newton"):
       it, ls = v[len("newton"):].split("/ls")
       out.append((v, with_options(game, iterations=int(it), ls_iterations=int(ls)), None))
+    elif v.startswith("cg"):  # the conjugate-gradient solver: no Cholesky of the nv x nv Hessian
+      it, ls = v[len("cg"):].split("/ls")
+      out.append((v, with_options(game, solver=mujoco.mjtSolver.mjSOL_CG, iterations=int(it),
+                                  ls_iterations=int(ls)), None))
+    elif v == "elliptic":  # 3 rows per condim-3 contact instead of the pyramid's 4
+      out.append((v, with_options(game, cone=mujoco.mjtCone.mjCONE_ELLIPTIC), None))
     elif v == "no_eulerdamp":
       out.append((v, with_options(game, disable=mujoco.mjtDisableBit.mjDSBL_EULERDAMP), None))
     elif v == "no_contacts":

@@ -31,6 +31,20 @@ GOAL_REWARD = 1000.0
 FRAME_SKIP = 5
 """The original's physics steps per env step; a game whose `SceneSpec.frame_skip` differs (run-to-goal ants:
 10 substeps of half the original's timestep, the same env step) has its own in `Game.frame_skip`."""
+MJX_LS_ITERATIONS = 4
+"""Line-search iterations of MJX's Newton solver (the MJCF, which MuJoCo C reads, keeps `SceneSpec.ls_iterations`,
+8). MJX runs its line search as a loop of fixed length, so under `vmap` every game pays for every iteration:
+4 costs 0.84 of the ants' env step and 0.91 of the humans' on an H100 (benchmarks/results/gpu_2026-12-22), and
+MJX at 4 steps every game bit for bit as at 8 (8 random starts x 20 env steps of uniform random actions in each
+of the five games, benchmarks/results/cpu_ls_fidelity/; tests/envs/test_mjx_line_search.py). MuJoCo C's line
+search is another algorithm that does not converge in 4 on these games, so the C backend stays at 8."""
+
+
+def put_mjx_model(mj_model: mujoco.MjModel):
+  """`mjx.put_model` with the games' MJX solver settings (`MJX_LS_ITERATIONS`)."""
+  model = mjx.put_model(mj_model)
+  return model.replace(opt=model.opt.replace(ls_iterations=min(MJX_LS_ITERATIONS,
+                                                                int(mj_model.opt.ls_iterations))))
 
 
 @struct.dataclass
@@ -108,7 +122,7 @@ class Game:
     self.scene_spec = scene_spec
     self.xml = scene.build_xml(scene_spec)
     self.mj_model = mujoco.MjModel.from_xml_string(self.xml)
-    self.model = mjx.put_model(self.mj_model)
+    self.model = put_mjx_model(self.mj_model)
     self.agents = (_agent_index(self.mj_model, 0), _agent_index(self.mj_model, 1))
     self.ctrl_low = jnp.asarray(self.mj_model.actuator_ctrlrange[self.agents[0].ctrl, 0], jnp.float32)
     self.ctrl_high = jnp.asarray(self.mj_model.actuator_ctrlrange[self.agents[0].ctrl, 1], jnp.float32)

@@ -138,6 +138,12 @@ def main(argv=None) -> int:
   p.add_argument("--out", default=str(DEFAULT_OUT))
   p.add_argument("--note", default="", help="free text stored beside the results (e.g. the commit run on)")
   args = p.parse_args(argv)
+  for run in args.runs:  # every run checked before anything is written
+    run_path = pathlib.Path(run)
+    if not any((run_path / f).exists() for f in ("report.json", "screen.json", "checkpoint")):
+      print(f"python -m experiments.published: {run} has no report.json, screen.json or checkpoint/ (not a "
+            "detection run folder)", file=sys.stderr)
+      return 2
   out = pathlib.Path(args.out)
   out.mkdir(parents=True, exist_ok=True)
   path = out / "summary.json"

@@ -335,9 +335,7 @@ def without_agent_contacts(game):
   if own is not None:
     return own()
   import mujoco
-  from mujoco import mjx
-
-  from envs.base import Game
+  from envs.base import Game, put_mjx_model
   if not isinstance(game, Game):
     return None
   root = ET.fromstring(game.xml)
@@ -351,7 +349,7 @@ def without_agent_contacts(game):
   free.mj_model = mujoco.MjModel.from_xml_string(free.xml)
   if free.mj_model.ngeom != game.mj_model.ngeom or free.mj_model.nbody != game.mj_model.nbody:
     raise RuntimeError("the contact-free model changed the geoms or bodies")
-  free.model = mjx.put_model(free.mj_model)
+  free.model = put_mjx_model(free.mj_model)
   return free
 
 

@@ -36,3 +36,16 @@ def test_false_finds_refuses_an_unknown_target_with_one_line(capsys, tmp_path):
   err = capsys.readouterr().err.strip().splitlines()
   assert len(err) == 1 and "--targets" in err[0], err
   assert list(tmp_path.iterdir()) == []
+
+
+def test_summary_refuses_a_folder_that_is_no_detection_run_and_writes_nothing(capsys, tmp_path):
+  good = tmp_path / "run"
+  good.mkdir()
+  (good / "report.json").write_text("{}")  # never read: the bad folder is refused first
+  bad = tmp_path / "empty"
+  bad.mkdir()
+  out = tmp_path / "summary"
+  assert published.main([str(good), str(bad), "--out", str(out)]) == 2
+  err = capsys.readouterr().err.strip().splitlines()
+  assert len(err) == 1 and "empty" in err[0] and "report.json" in err[0], err
+  assert not out.exists()
