@@ -34,7 +34,8 @@ FRAME_SKIP = 5
 MJX_LS_ITERATIONS = 4
 """Line-search iterations of MJX's Newton solver (the MJCF, which MuJoCo C reads, keeps `SceneSpec.ls_iterations`,
 8). MJX runs its line search as a loop of fixed length, so under `vmap` every game pays for every iteration:
-4 costs 0.84 of the ants' env step and 0.91 of the humans' on an H100 (benchmarks/results/gpu_2026-12-22), and
+4 costs 0.84 of the ants' env step and 0.91 of the humans' on an H100 (benchmarks/results/gpu_2026-12-22), 0.83
+and 0.90 on an H200 (gpu_2026-12-24), and
 MJX at 4 steps every game bit for bit as at 8 (8 random starts x 20 env steps of uniform random actions in each
 of the five games, benchmarks/results/cpu_ls_fidelity/; tests/envs/test_mjx_line_search.py). MuJoCo C's line
 search is another algorithm that does not converge in 4 on these games, so the C backend stays at 8."""
