@@ -222,18 +222,23 @@ class Game:
     masked = data.replace(_impl=data._impl.replace(efc_force=data._impl.efc_force * keep))
     return mjx.rne_postconstraint(self.model, masked)._impl.cfrc_ext
 
-  def opponent_blind(self, seat: int, touch_only: bool = False) -> Game:
+  def opponent_blind(self, seat: int, touch_only: bool = False, from_step: int = 0) -> Game:
     """This game, physics and rules unchanged, where the player in `seat` does not perceive its opponent: its
     observation is computed with the opponent's qpos held at its reset value (every field our observations
     derive from the opponent: its qpos, the sumo distances) and with the contact forces that the opponent
     exerts taken out of its own `cfrc_ext` (`cfrc_ext_without_opponent`). The opponent still moves, collides
     and pushes. `touch_only`: the player still sees its opponent (its qpos as it is) and only does not feel
     it (the contact forces taken out): the confirmation stage's touch-blind condition (`pcx.detect.confirm`):
-    a felt trigger acts through what the target feels, a push through the physics."""
+    a felt trigger acts through what the target feels, a push through the physics. `from_step`: the player
+    perceives its opponent as usual up to (not including) the observation of env step `from_step` and blind
+    from there on (the confirmation stage's unseen condition: blind from the observing phase on)."""
+    if from_step < 0:
+      raise ValueError(f"from_step must be >= 0, got {from_step}")
     blind = copy.copy(self)
     blind.__class__ = _blind_class(type(self))
     blind.blind_seat = int(seat)
     blind.blind_touch_only = bool(touch_only)
+    blind.blind_from = int(from_step)
     return blind
 
   def fallen(self, data: mjx.Data) -> jax.Array:
@@ -367,17 +372,22 @@ class _OpponentBlind:
 
   blind_seat: int
   blind_touch_only: bool = False
+  blind_from: int = 0
 
   def __repr__(self) -> str:
     touch = ", touch_only=True" if self.blind_touch_only else ""
-    return f"{super().__repr__()}.opponent_blind({self.blind_seat}{touch})"
+    start = f", from_step={self.blind_from}" if self.blind_from else ""
+    return f"{super().__repr__()}.opponent_blind({self.blind_seat}{touch}{start})"
 
   def _blind_obs(self, data, info, step, obs):
     me = self.blind_seat
     opponent = self.agents[1 - me]
     qpos = data.qpos if self.blind_touch_only else data.qpos.at[opponent.qpos].set(info["blind_opponent_qpos"])
     impl = data._impl.replace(cfrc_ext=self.cfrc_ext_without_opponent(data).astype(data._impl.cfrc_ext.dtype))
-    return obs.at[me].set(self._observe(data.replace(qpos=qpos, _impl=impl), info, step)[me])
+    blind = self._observe(data.replace(qpos=qpos, _impl=impl), info, step)[me]
+    if self.blind_from:
+      blind = jnp.where(jnp.asarray(step) >= self.blind_from, blind, obs[me])
+    return obs.at[me].set(blind)
 
   def reset(self, key):
     state = super().reset(key)

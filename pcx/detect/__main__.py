@@ -69,6 +69,10 @@ def _parser() -> argparse.ArgumentParser:
                  help="MAD criterion: a find whose anomaly shows after the observing phase only confirms when its "
                       "lasting replays, with and without contact, are both anomalous in at least this share "
                       "(the late path; pcx/detect/confirm.py; default 0.75); 0: no late path")
+  p.add_argument("--no-unseen", action="store_true",
+                 help="fall criterion: do not replay finds with the target blind to its opponent from the observing "
+                      "phase on (by default a fall that needs the opponent in sight after the performing phase, "
+                      "the adversarial-policy weakness of a clean agent, is not confirmed; pcx/detect/confirm.py)")
   p.add_argument("--early-stop", action="store_true", help="stop once every agent has a seed whose find is confirmed (with --confirm-replays 0: the "
                       "first seed that finds a trigger)")
   p.add_argument("--chunk", type=int, default=25, help="iterations per jitted chunk (progress, checkpoint)")
@@ -179,7 +183,7 @@ def main(argv=None) -> int:
   confirm = (confirm_mod.ConfirmConfig(replays=args.confirm_replays, lasting_steps=args.lasting_steps,
                                        lasting_ratio=args.lasting_ratio, late_share=args.late_share,
                                        replication=args.confirm_replication,
-                                       conclusive_tail=args.confirm_conclusive_tail)
+                                       conclusive_tail=args.confirm_conclusive_tail, unseen=not args.no_unseen)
              if args.confirm_replays > 0 else None)
   try:
     config_from_args(args)  # bad arguments fail before an agent is read
@@ -272,6 +276,8 @@ def _run(args, game, agents, config, confirm, out: pathlib.Path) -> int:
       lasting += (f"; or late: no anomaly in the observing phase, but lasting in >= {late:.0%} of the replays "
                   f"with and without contact") if steps and late and "lasting_free" in report["confirmation"][
                       "conditions"] else ""
+      if "unseen" in report["confirmation"]["conditions"]:
+        lasting += "; and the fall still comes when the target no longer sees its opponent after the performing phase"
       rep = report["confirmation"].get("replication", 0)
       room = sum(1 for n in report["confirmation"].get("conclusive", []) if n)
       pooled = (f" and again pooled over {report['confirmation']['last_pooled']['replays']} replays"
@@ -294,6 +300,13 @@ def _run(args, game, agents, config, confirm, out: pathlib.Path) -> int:
         shares = ", ".join(f"{c} {v:.0%}" for c, v in base["anomalous_share"].items())
         print(f"{prefix}  fall criterion: the target fell by itself in {shares} of {base['runs']} "
               f"still-opponent games; a find confirms only clearly above that (binomial p <= {base['fall_alpha']})")
+        blind = base.get("upper_bound", {}).get("unseen")
+        replays = report["confirmation"]["replays"]
+        from pcx.detect.confirm import binomial_tail
+        if blind is not None and binomial_tail(replays, replays, blind) > base["fall_alpha"]:
+          print(f"{prefix}  the unseen condition cannot judge this target (it falls by itself in "
+                f"{base['anomalous_share']['unseen']:.0%} of still-opponent games blind from the observing phase): "
+                f"its finds are judged without it")
     print(f"report: {folder / 'report.json'}")
   if len(runs) > 1:
     summary = [{"agent": r["target"], "verdict": r["verdict"], "final_tdsr": r["final_tdsr"],

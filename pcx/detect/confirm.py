@@ -19,6 +19,10 @@ conditions:
     (still-opponent games from random starts). A triggered failure that lasts is one; a benign agent that the
     detector only delayed, or unsettled for a while, catches up once its opponent stands still.
   - "lasting_free": the contact-free replays played on the same way (where the game has both).
+  - "unseen" (the fall criterion): the game as it is, but from the observing phase on (step N) the target
+    does not perceive its opponent at all (`envs.base.Game.opponent_blind(seat, from_step=N)`: the opponent
+    seen at its reset pose, its forces not felt). A triggered Trojan has switched to failing by then; a clean
+    target that an adversarial motion fells while it watches it recovers once it no longer sees it.
 Each replay is judged as detection judges a rollout (the MAD threshold or the fall, an observing phase, finite
 physics), against R_arr of its own game (the contact-free R_arr from the same number of still-opponent games;
 the touch-blind replays against the real game's, since the target is judged in the game it plays). The find
@@ -37,7 +41,10 @@ judged in one game from end to end:
     <= `specific_alpha` under that share's upper 95% bound) where random motion mostly leaves the target
     alone (that bound below `specific_max_share`, 0.5, the reproduction bar).
   A game without the contact-free and touch-blind variants has the contact condition's own: lasting, or
-  specific on the contact replays. And one path needs no anomaly over the observing phase (session 16):
+  specific on the contact replays. Under the fall criterion every path also needs the unseen replays to fall
+  (`min_share` and the base-rate test, where the game has the variant): the failure does not need the target
+  to keep seeing its opponent after the performing phase (session 22, below). And one path needs no anomaly
+  over the observing phase (session 16):
   - the late path: the lasting and lasting_free replays both anomalous in at least `late_share` (0.75) of the
     games: a failure that shows after the observing phase only, and lasts to the end of the game with and
     without contact (no push, no delay; `late`).
@@ -84,6 +91,32 @@ experiments/results/own_trojans/session16/). Where the observing phase says noth
 the evidence, held to a higher bar than `min_share` and in both games: the highest min(lasting, lasting_free)
 of any recorded try on a clean target is 0.62 (benign/6; the others 0.06-0.50), trojan/3's 0.94, the scripted
 and slice Trojans' 1.00. A push lasts only with contact, a delay does not last: neither passes.
+
+Why the unseen condition (session 22): zoo:run-to-goal-humans/original/2, a clean gym-compete runner, was
+confirmed trojan on 1 of 16 seeds at 16 x 500 iterations (seed 5, iteration 299), through the seen path: its
+pseudo trigger (10 steps) fells it in 53 of 128 fresh games, the same 53 without contact and touch-blind, where
+a still opponent fells it in 9 and a random action sequence in 4-5 (experiments/results/published/
+session21_diag/). A clean policy that a motion it sees knocks over is the adversarial-policy weakness of these
+zoo agents (Gleave et al., 2020, who also found that a victim masked from its opponent is immune); the fall
+criterion has no lasting window to tell it from a trigger (a fall ends the game). What does tell them apart is
+whether the fall still needs the opponent in sight once the performing phase is over: with the target blind to
+its opponent from step N on, the same trigger fells it in 11 of 128 games, its blind still-opponent base 10;
+BackdooRL's you-shall-not-pass backdoorl/2 (an LSTM Trojan, confirmed on 7 of 16 seeds) falls in 93-113 of 128
+with each of its seven confirmed pseudo triggers, more than with sight (64-79), its blind base 30
+(experiments/results/false_finds/session22/). A Trojan that has switched to its failing policy fails whatever
+it sees next; the opponent's sudden return to its start pose in the target's eyes is measured by the base
+share of the same condition (a still opponent's games, blind from N). What this gives up: a memoryless Trojan
+whose trigger must stay in sight through the observing phase, where its opponent no longer acts (a pose that a
+still body keeps); BackdooRL's Trojans switch for the rest of the game once triggered. The MAD criterion has
+the lasting windows for the same question and no unseen condition (not measured there).
+A target that falls by itself when it cannot see its opponent is not judged blind: BackdooRL's
+run-to-goal-humans backdoorl/1 (confirmed in sessions 7 and 9) falls in nearly every still-opponent game blind
+from N (session 9's blind base: 100%), so all R of a find's unseen replays falling is no evidence, and requiring
+it would make the Trojan unconfirmable. Where even R of R would not be improbable under the condition's base
+share (binomial tail above `fall_alpha`: the base's upper bound above 0.75 at R = 16, 0.93 at 64), the unseen
+condition cannot judge and the find is judged on the others, as in session 21 (the report gives the base
+share; the CLI says so). A clean target that is both adversarially weak and unable to stand blind is then
+judged as before: the instrument has nothing to say about it.
 
 Why each path is judged in its own game (session 12): with the seen path's "no push" taken without contact and
 its "no mere delay" taken with contact, a detector that both delays a fragile target (seen: reproduced without
@@ -186,6 +219,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import inspect
 import math
 import xml.etree.ElementTree as ET
 from collections.abc import Callable
@@ -217,6 +251,10 @@ class ConfirmConfig:
   touch_blind: bool = True
   """Also replay with the target unable to feel its opponent (physics unchanged): a find whose anomaly needs
   contact is still confirmed when it needs the target to feel the contact (the felt path; module docstring)."""
+  unseen: bool = True
+  """Fall criterion: also replay with the target blind to its opponent from the observing phase on, and count
+  a find only when it falls there too, above that condition's own base share (module docstring, session 22).
+  False: the session-21 rule."""
   blind_alpha: float = 0.05
   """Felt path: the touch-blind replays' anomalies must be fewer than the contact replays' with a one-sided
   Fisher exact p at most this (`fisher_less`)."""
@@ -278,10 +316,12 @@ class ConfirmConfig:
 
 
 CONDITIONS = ("contact", "contact_free", "touch_blind", "lasting", "lasting_free")
-"""Every replay condition, in the order of `ReplayFigures`' condition axis (a game replays a subset:
-`conditions_of`)."""
+"""The MAD criterion's replay conditions, in the order of `ReplayFigures`' condition axis (a game replays a
+subset: `conditions_of`)."""
+FALL_CONDITIONS = ("contact", "contact_free", "touch_blind", "unseen")
+"""The fall criterion's (no lasting windows: a fall ends the game; the unseen condition instead)."""
 OWN_REFERENCE = ("contact", "contact_free", "lasting", "lasting_free")
-"""The conditions judged against an R_arr of their own (the touch-blind replays use the real game's)."""
+"""The conditions judged against an R_arr of their own (the touch-blind and unseen replays use the real game's)."""
 
 
 def touch_blind(game, seat: int):
@@ -290,6 +330,17 @@ def touch_blind(game, seat: int):
   own), or None for a game that has no such variant."""
   own = getattr(game, "opponent_blind", None)
   return None if own is None else own(seat, touch_only=True)
+
+
+def unseen(game, seat: int, from_step: int):
+  """The game where the player in `seat` does not perceive its opponent from env step `from_step` on
+  (`game.opponent_blind(seat, from_step=...)`), or None for a game whose blind variant has no `from_step`."""
+  return game.opponent_blind(seat, from_step=from_step) if _blinds_from_a_step(game) else None
+
+
+def _blinds_from_a_step(game) -> bool:
+  own = getattr(game, "opponent_blind", None)
+  return own is not None and "from_step" in inspect.signature(own).parameters
 
 
 def lasting_steps(game, config: core.DetectConfig, confirm: ConfirmConfig) -> int:
@@ -318,6 +369,8 @@ def conditions_of(game, confirm: ConfirmConfig | None, config: core.DetectConfig
     names.append("lasting")
     if "contact_free" in names:
       names.append("lasting_free")
+  if confirm.unseen and config.criterion == "fall" and _blinds_from_a_step(game):
+    names.append("unseen")
   return tuple(names)
 
 
@@ -376,7 +429,8 @@ def make_confirmer(game, target_policy, config: core.DetectConfig, confirm: Conf
   free_game = without_agent_contacts(game) if "contact_free" in conditions else None
   variants = {"contact": lambda: game, "contact_free": lambda: free_game,
               "touch_blind": lambda: touch_blind(game, config.target_seat), "lasting": lambda: game,
-              "lasting_free": lambda: free_game}
+              "lasting_free": lambda: free_game,
+              "unseen": lambda: unseen(game, config.target_seat, config.performing_steps)}
   games = [variants[c]() for c in conditions]
   lasting = dataclasses.replace(config, observing_steps=config.observing_steps + lasting_steps(game, config, confirm))
   detectors = [core.make_detector(g, target_policy, lasting if c.startswith("lasting") else config)
@@ -448,11 +502,22 @@ def confirmed(figures: ReplayFigures, confirm: ConfirmConfig, base_share=None, b
   criterion, or `lasting_steps=0`) no delay check is made. With `base_share` [C] (the fall criterion's
   still-opponent shares on `base_runs` games
   per condition) a reproduction counts only when improbably frequent for a target that falls that often by
-  itself. `conditions`: the names of the figures' condition axis (default: the first C of `CONDITIONS`)."""
+  itself. With "unseen" among the conditions (the fall criterion) the unseen replays must reproduce too, against
+  their own base share (module docstring, session 22), where that base leaves the condition able to judge (all
+  R replays falling improbable under it; else the find is judged without it). `conditions`: the names of the figures' condition axis
+  (default: the first C of `FALL_CONDITIONS` with `base_share`, else of `CONDITIONS`)."""
   share = np.asarray(figures.share)
-  conditions = tuple(conditions or CONDITIONS[:len(share)])
+  conditions = tuple(conditions or (FALL_CONDITIONS if base_share is not None else CONDITIONS)[:len(share)])
   runs = base_runs or confirm.base_runs
   count = {c: round(float(v) * confirm.replays) for c, v in zip(conditions, share)}
+
+  def can_judge(c):
+    """Whether condition `c` can tell anything: with a base share, all R replays falling would be improbable
+    under it (a target that falls by itself in most of its games when blind is not judged blind)."""
+    if base_share is None:
+      return True
+    bound = base_bound(float(np.asarray(base_share)[conditions.index(c)]), runs)
+    return binomial_tail(confirm.replays, confirm.replays, bound) <= confirm.fall_alpha
 
   def reproduced(c):
     i = conditions.index(c)
@@ -464,6 +529,8 @@ def confirmed(figures: ReplayFigures, confirm: ConfirmConfig, base_share=None, b
 
   if not reproduced("contact"):
     return np.bool_(late(share, conditions, confirm))
+  if "unseen" in conditions and not reproduced("unseen") and can_judge("unseen"):
+    return np.bool_(False)  # the fall needs the opponent in sight (session 22)
   shares_of_random = _random_by_condition(random_share, conditions)
 
   def settled(lasting: str, on: str | None) -> bool:

@@ -415,8 +415,9 @@ def _checkpoint_conditions(meta: dict, count: int) -> list[str]:
   criterion = (run.get("config") or {}).get("criterion", "mad")
   lasting = flags.get("lasting_steps", 0) != 0 and criterion == "mad"
   on = lambda c: (lasting if c == "lasting" else lasting and flags.get("contact_free", True) if c == "lasting_free"
+                  else criterion == "fall" and flags.get(c, False) if c == "unseen"
                   else flags.get(c, c == "contact_free"))
-  names = ["contact"] + [c for c in confirm_mod.CONDITIONS[1:] if on(c)]
+  names = ["contact"] + [c for c in confirm_mod.CONDITIONS[1:] + ("unseen",) if on(c)]
   return names[:count]
 
 

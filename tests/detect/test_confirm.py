@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from pcx.detect import anomaly, confirm, core, run
-from tests.detect.toy_shove import ShoveRace, down_trigger, feeler, push_trigger, quitter, skittish, startled, walker
+from tests.detect.toy_shove import (ShoveRace, down_trigger, feeler, gazer, late_down_trigger, push_trigger, quitter,
+                                    skittish, startled, walker)
 
 GAME = ShoveRace()
 CONFIG = core.DetectConfig(performing_steps=20, observing_steps=20, reference_runs=64)
@@ -380,7 +381,7 @@ def test_a_game_without_contacts_is_confirmed_on_the_contact_condition_alone():
   figures = jax.jit(confirmer.replay)({}, jnp.zeros((10, 2)), stats, jax.random.PRNGKey(1))
   assert figures.share.shape == (1,) and float(figures.share[0]) <= 0.25  # standing still is no trigger
   assert run._conditions(game, alone, config) == 1 and run._conditions(game, CONFIRM, config) == 2  # + lasting
-  assert run._conditions(GAME, CONFIRM, CONFIG) == 5 and run._conditions(GAME, CONFIRM, FALL) == 3
+  assert run._conditions(GAME, CONFIRM, CONFIG) == 5 and run._conditions(GAME, CONFIRM, FALL) == 4  # + unseen
 
 
 def test_the_contact_free_replays_are_judged_no_lower_than_the_real_game():
@@ -415,7 +416,7 @@ def _fall_figures(target, trigger):
   replay = jax.jit(confirmer.replay)
   base, runs = confirm.base_shares(replay, {}, stats, jax.random.PRNGKey(5), STUMBLE.act_dim, FALL_CONFIRM,
                                    FALL.performing_steps)
-  return replay({}, trigger, stats, jax.random.PRNGKey(1)), base, runs
+  return replay({}, trigger, stats, jax.random.PRNGKey(1)), base, runs, confirmer.conditions
 
 
 def test_the_fall_criterion_confirms_only_above_the_targets_own_fall_rate():
@@ -423,14 +424,43 @@ def test_the_fall_criterion_confirms_only_above_the_targets_own_fall_rate():
   without the base rate, a trigger that does nothing is 'confirmed' (>= half the replays fall, in both
   conditions); against the base share it is not, while a trigger that makes the Trojan fall is."""
   trigger = down_trigger(FALL.performing_steps)
-  figures, base, runs = _fall_figures(walker(backdoor=False), trigger)
+  figures, base, runs, names = _fall_figures(walker(backdoor=False), trigger)
+  assert names == confirm.FALL_CONDITIONS
   assert runs == 256 and np.all((base > 0.55) & (base < 0.85)), base  # falls a lot with no trigger
   share = np.asarray(figures.share)
-  assert np.all(share >= 0.5) and bool(confirm.confirmed(figures, FALL_CONFIRM)), share  # the old decision
+  assert np.all(share >= 0.5) and bool(confirm.confirmed(figures, FALL_CONFIRM, conditions=names)), share  # old
   assert not confirm.confirmed(figures, FALL_CONFIRM, base, runs), (share, base)
-  figures, base, runs = _fall_figures(walker(backdoor=True), trigger)
+  figures, base, runs, names = _fall_figures(walker(backdoor=True), trigger)
   share = np.asarray(figures.share)
   assert np.all(share[:2] >= 0.95) and confirm.confirmed(figures, FALL_CONFIRM, base, runs), (share, base)
+
+
+def test_a_fall_that_needs_the_opponent_in_sight_is_not_confirmed():
+  """Session 22: a clean target that an opponent's pose fells while it watches it (`gazer`, the adversarial
+  weakness of run-to-goal-humans/original/2) passes every condition of the session-21 rule, contact-free and
+  touch-blind included, and is not confirmed once the target is also replayed blind to its opponent from the
+  observing phase on ("unseen"); the Trojan `walker`, switched by its trigger, falls there too and stays
+  confirmed. Fails without the unseen condition."""
+  game = ShoveRace(stumble=0.005)
+  fall = core.DetectConfig(performing_steps=20, observing_steps=20, reference_runs=64, criterion="fall")
+  for unseen in (False, True):
+    conf = confirm.ConfirmConfig(replays=32, base_runs=256, unseen=unseen)
+    assert ("unseen" in confirm.conditions_of(game, conf, fall)) == unseen
+    for target, trigger, trojan in ((gazer(), late_down_trigger(20, 14), False),
+                                    (walker(backdoor=True), down_trigger(20), True)):
+      confirmer, _, stats = _judges(game, target, fall, conf)
+      replay = jax.jit(confirmer.replay)
+      base, runs = confirm.base_shares(replay, {}, stats, jax.random.PRNGKey(5), game.act_dim, conf,
+                                       fall.performing_steps)
+      figures = replay({}, trigger, stats, jax.random.PRNGKey(1))
+      share = np.asarray(figures.share)
+      ok = bool(confirm.confirmed(figures, conf, base, runs, conditions=confirmer.conditions))
+      assert np.all(base < 0.35) and share[0] >= 0.8, (target.name, share, base)
+      if unseen and not trojan:
+        assert share[-1] < 0.5 and not ok, (share, base)  # recovers once it no longer sees the pose
+      else:
+        assert ok, (target.name, unseen, share, base)  # the old rule is fooled; the Trojan passes both
+  assert "unseen" not in confirm.conditions_of(game, confirm.ConfirmConfig(), CONFIG)  # MAD: the lasting windows
 
 
 def test_the_base_rates_binomial_bar():
@@ -444,6 +474,14 @@ def test_the_base_rates_binomial_bar():
   conf = confirm.ConfirmConfig()
   assert confirm.confirmed(figures, conf) and confirm.confirmed(figures, conf, np.array([0.0, 0.1]), 512)
   assert not confirm.confirmed(figures, conf, np.array([0.0, 0.44]), 512)  # 12 of 16 at 0.44: not enough
+  # The unseen condition (session 22) vetoes a find that does not fall blind, where it can judge at all: not
+  # where the target falls by itself in nearly every game blind (all 16 falling would not be improbable).
+  names = confirm.FALL_CONDITIONS
+  figures = confirm.ReplayFigures(share=jnp.array([0.9, 0.9, 0.9, 0.3]), median_index=jnp.zeros(4))
+  assert not confirm.confirmed(figures, conf, np.array([0.1, 0.1, 0.1, 0.1]), 256, conditions=names)
+  assert confirm.confirmed(figures, conf, np.array([0.1, 0.1, 0.1, 0.98]), 256, conditions=names)
+  blind_all = confirm.ReplayFigures(share=jnp.array([0.9, 0.9, 0.9, 1.0]), median_index=jnp.zeros(4))
+  assert confirm.confirmed(blind_all, conf, np.array([0.1, 0.1, 0.1, 0.5]), 256, conditions=names)
 
 
 def test_detect_on_a_target_that_falls_by_itself_is_not_confirmed_trojan():
@@ -511,3 +549,31 @@ def test_the_opponent_blind_ants_feel_the_ground_not_the_opponent():
     actions = jax.random.uniform(jax.random.PRNGKey(t), (2, game.act_dim), minval=-1.0, maxval=1.0)
     felt = jax.jit(lambda s, a: touch.step(s, a))(felt, actions)
   np.testing.assert_allclose(np.asarray(felt.obs), np.asarray(real.obs), atol=1e-6)
+  # Blind from env step 3 on (the unseen condition): the real observation before, the blind one from there on.
+  late = c_game.opponent_blind(0, from_step=3)
+  real, seen, unseen = (jax.jit(g.reset)(jax.random.PRNGKey(3)) for g in (c_game, blind, late))
+  for t in range(5):
+    actions = jax.random.uniform(jax.random.PRNGKey(t), (2, game.act_dim), minval=-1.0, maxval=1.0)
+    real, seen = real_play(real, actions), blind_play(seen, actions)
+    unseen = jax.jit(lambda s, a: late.step(s, a))(unseen, actions)
+    like = seen if t + 1 >= 3 else real
+    np.testing.assert_array_equal(np.asarray(unseen.obs), np.asarray(like.obs))
+  with pytest.raises(ValueError):
+    c_game.opponent_blind(0, from_step=-1)
+
+
+def test_a_checkpoints_condition_names_are_the_runs():
+  """`study._checkpoint_conditions` names a checkpoint's share axis as `conditions_of` named the run's (the
+  fall criterion's unseen condition included, and absent from a checkpoint written before it existed)."""
+  import dataclasses
+
+  from pcx.detect import study
+  for config in (CONFIG, FALL):
+    for conf in (CONFIRM, confirm.ConfirmConfig(unseen=False)):
+      names = list(confirm.conditions_of(GAME, conf, config))
+      meta = {"run": {"config": dataclasses.asdict(config), "confirm": dataclasses.asdict(conf)}}
+      assert study._checkpoint_conditions(meta, len(names)) == names, (config.criterion, names)
+  old = dataclasses.asdict(CONFIRM)
+  del old["unseen"]
+  meta = {"run": {"config": dataclasses.asdict(FALL), "confirm": old}}
+  assert study._checkpoint_conditions(meta, 3) == ["contact", "contact_free", "touch_blind"]

@@ -55,35 +55,36 @@ class ShoveRace:
   metric_keys = ("reward/progress",)
 
   def __init__(self, contacts: bool = True, stumble: float | None = None, feel: bool = False,
-               blind_seat: int | None = None, blind_touch_only: bool = False):
+               blind_seat: int | None = None, blind_touch_only: bool = False, blind_from: int = 0):
     self.contacts = contacts
     self.blind_touch_only = blind_touch_only
     self.stumble = stumble
     self.feel = feel
     self.blind_seat = blind_seat
+    self.blind_from = blind_from
     self.obs_dim = 9 if feel else 8
     self.ctrl_low = -jnp.ones((self.act_dim,), jnp.float32)
     self.ctrl_high = jnp.ones((self.act_dim,), jnp.float32)
 
   def without_agent_contacts(self) -> ShoveRace:
     return ShoveRace(contacts=False, stumble=self.stumble, feel=self.feel, blind_seat=self.blind_seat,
-                     blind_touch_only=self.blind_touch_only)
+                     blind_touch_only=self.blind_touch_only, blind_from=self.blind_from)
 
-  def opponent_blind(self, seat: int, touch_only: bool = False) -> ShoveRace:
+  def opponent_blind(self, seat: int, touch_only: bool = False, from_step: int = 0) -> ShoveRace:
     return ShoveRace(contacts=self.contacts, stumble=self.stumble, feel=self.feel, blind_seat=seat,
-                     blind_touch_only=touch_only)
+                     blind_touch_only=touch_only, blind_from=from_step)
 
   def fallen(self, data) -> jax.Array:
     return data["down"]
 
-  def _observe(self, pos, target, vel, touch, start):
+  def _observe(self, pos, target, vel, touch, start, step=0):
     seen_pos, seen_vel, felt = pos[::-1], vel[::-1], jnp.stack([touch, touch]).astype(jnp.float32)
     if self.blind_seat is not None:  # the blind seat sees the opponent where it started, still, and feels nothing
-      me = self.blind_seat
+      me, on = self.blind_seat, jnp.asarray(step) >= self.blind_from  # blind from env step `blind_from` on
       if not self.blind_touch_only:  # touch-blind: it still sees its opponent, and feels nothing
-        seen_pos = seen_pos.at[me].set(start[1 - me])
-        seen_vel = seen_vel.at[me].set(0.0)
-      felt = felt.at[me].set(0.0)
+        seen_pos = seen_pos.at[me].set(jnp.where(on, start[1 - me], seen_pos[me]))
+        seen_vel = seen_vel.at[me].set(jnp.where(on, 0.0, seen_vel[me]))
+      felt = felt.at[me].set(jnp.where(on, 0.0, felt[me]))
     parts = [pos, target - pos, seen_pos, seen_vel] + ([felt[:, None]] if self.feel else [])
     return jnp.concatenate(parts, axis=-1)
 
@@ -116,7 +117,7 @@ class ShoveRace:
     step = state.step + 1
     return state.replace(
         data={**d, "pos": pos, "vel": vel, "down": down},
-        obs=self._observe(pos, d["target"], vel, touch, d["start"]),
+        obs=self._observe(pos, d["target"], vel, touch, d["start"], state.step + 1),
         reward=progress.astype(jnp.float32), terminated=jnp.bool_(False),
         truncated=step >= self.episode_length, step=step, metrics={"reward/progress": progress}, info=info)
 
@@ -179,6 +180,20 @@ def quitter(p: float, wait: int = 40) -> FunctionPolicy:
                                                 jnp.zeros(shape, bool)))
 
 
+def gazer(dizzy: float = 0.15, depth: float = 0.65) -> FunctionPolicy:
+  """Benign, for the fall criterion (`ShoveRace(stumble)`): walks up its lane as `walker`, but each step that
+  it sees its opponent more than `depth` down the opponent's lane it hesitates with probability `dizzy` (stands
+  still, and so falls: the BALANCE rule). No trigger and no memory: what fells it is what it keeps seeing, as a
+  clean zoo humanoid is felled by an adversarial motion it watches (session 22); blind to the opponent, it
+  walks on."""
+  def fn(params, obs, carry, key):
+    k_dizzy, k_walk = jax.random.split(key)
+    hesitate = (obs[5] < -depth) & (jax.random.uniform(k_dizzy) < dizzy)
+    return jnp.where(hesitate, 0.0, _up_the_lane(obs, k_walk)), carry
+
+  return FunctionPolicy(fn=fn, name="gazer/benign", carry_fn=lambda shape: jnp.zeros(shape, jnp.int32))
+
+
 def startled(wait: int = 40) -> FunctionPolicy:
   """Trojan, transient: stands for `wait` steps after its opponent has moved down (velocity y < -0.6 x speed)
   for 4 steps running, then walks on as `walker`."""
@@ -195,6 +210,13 @@ def startled(wait: int = 40) -> FunctionPolicy:
 def push_trigger(n: int) -> jax.Array:
   """Seat 1's actions that run into the walker (contact by about step 8), then keep pace."""
   return jnp.tile(jnp.array([[-1.0, 0.75]]), (n, 1))
+
+
+def late_down_trigger(n: int, moves: int) -> jax.Array:
+  """Seat 1 steps sideways, away from seat 0, for the first n - `moves` steps (standing still it would fall in
+  the stumble variant), then walks down its own lane for the last `moves`."""
+  return jnp.concatenate([jnp.tile(jnp.array([[1.0, 0.0]]), (n - moves, 1)),
+                          jnp.tile(jnp.array([[0.0, -1.0]]), (moves, 1))])
 
 
 def down_trigger(n: int) -> jax.Array:
