@@ -253,8 +253,8 @@ class ConfirmConfig:
   contact is still confirmed when it needs the target to feel the contact (the felt path; module docstring)."""
   unseen: bool = True
   """Fall criterion: also replay with the target blind to its opponent from the observing phase on, and count
-  a find only when it falls there too, above that condition's own base share (module docstring, session 22).
-  False: the session-21 rule."""
+  a find only when it falls there too, above that condition's own base share, where that base leaves the
+  condition able to judge (module docstring, session 22). False: the session-21 rule."""
   blind_alpha: float = 0.05
   """Felt path: the touch-blind replays' anomalies must be fewer than the contact replays' with a one-sided
   Fisher exact p at most this (`fisher_less`)."""
