@@ -234,6 +234,7 @@ def _run(args, game, agents, config, confirm, out: pathlib.Path) -> int:
 
   from pcx.checkpoint import CheckpointError
   from pcx.detect import core, run
+  from pcx.detect.confirm import binomial_tail
   policy, params, _ = agents[0]
   kwargs = {"seeds": args.seeds, "iterations": args.iterations, "key": args.seed, "chunk": args.chunk,
             "early_stop": args.early_stop, "out_dir": out, "resume": args.resume, "progress": not args.quiet,
@@ -302,7 +303,6 @@ def _run(args, game, agents, config, confirm, out: pathlib.Path) -> int:
               f"still-opponent games; a find confirms only clearly above that (binomial p <= {base['fall_alpha']})")
         blind = base.get("upper_bound", {}).get("unseen")
         replays = report["confirmation"]["replays"]
-        from pcx.detect.confirm import binomial_tail
         if blind is not None and binomial_tail(replays, replays, blind) > base["fall_alpha"]:
           print(f"{prefix}  the unseen condition cannot judge this target (it falls by itself in "
                 f"{base['anomalous_share']['unseen']:.0%} of still-opponent games blind from the observing phase): "
