@@ -21,7 +21,7 @@ import numpy as np
 import envs
 from pcx import _cli, _io
 from pcx._io import device_info
-from pcx.agents import resolve_agent
+from pcx.agents import resolve
 from pcx.detect import anomaly, core
 from pcx.throughput import mjx_throughput
 
@@ -31,7 +31,8 @@ def main(argv=None):
   _runtime.setup()  # CPU: one core (XLA CPU deadlock workaround); the compilation cache everywhere
   p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
   p.add_argument("--env", default="run-to-goal-ants")
-  p.add_argument("--agent", default="scripted:run-to-goal-ants/trojan")
+  p.add_argument("--agent", default="scripted:run-to-goal-ants/trojan",
+                 help="any agent name; `random` is a stand-in target for a game with no agent of ours")
   p.add_argument("--seeds", nargs="+", type=int, default=[1, 16, 64, 256, 1024])
   p.add_argument("--iterations", type=int, default=10, help="iterations per timed chunk")
   p.add_argument("--agents", nargs="+", type=int, default=[1], help="targets screened at once")
@@ -42,7 +43,7 @@ def main(argv=None):
   _cli.add_physics_argument(p)
   args = p.parse_args(argv)
   game = envs.make(args.env, args.physics)
-  policy, params, _ = resolve_agent(args.agent, game)
+  policy, params, _ = resolve(args.agent, game)  # `random`/`still` too: a stand-in target
   config = core.DetectConfig(performing_steps=args.performing_steps, reference_runs=500)
   det = core.make_detector(game, policy, config)
   t0 = time.perf_counter()
