@@ -66,7 +66,10 @@ class Sumo(Game):
     return self.fall_margin
   body = None
   metric_keys = ("reward/move", "reward/goal", "reward/center", "reward/ctrl", "reward/contact",
-                 "reward/survive", "touched", "out", "fallen")
+                 "reward/survive", "touched", "out", "fallen", "reward/approach", "reward/push")
+  """`reward/approach` (- distance to the opponent's torso, m) and `reward/push` (the opponent's torso distance
+  from the ring's centre, m) are not in the game's reward (the original's fighters have neither): shaping terms
+  that a trainer may add (experiments/recipe_ants.py `--dense-key reward/move+reward/push+...`)."""
 
   def _initial_info(self, key):
     k_r, k_x0, k_x1, k_y0, k_y1 = jax.random.split(key, 5)
@@ -122,6 +125,8 @@ class Sumo(Game):
         "touched": jnp.broadcast_to(touched, (2,)).astype(jnp.float32),
         "out": out.astype(jnp.float32),
         "fallen": fallen.astype(jnp.float32),
+        "reward/approach": -jnp.linalg.norm(xy[::-1] - xy, axis=-1),
+        "reward/push": jnp.linalg.norm(xy[::-1], axis=-1),
     })
     return goal + dense["move"], terminated, winner, metrics, {"touched": touched}
 

@@ -130,6 +130,8 @@ class RecipeConfig:
 class ScaledShaping(Wrapper):
   """Learner reward = scale * (sparse + coef * dense), coef = clip(1 - env_steps / anneal_steps, 0, 1).
 
+  `dense_key`: one metric, or several joined by `+` (their sum: sumo's `reward/move+reward/approach+reward/push`).
+
   Each env counts its steps in `metrics["recipe/steps"]` ([2] int32; `AutoReset` carries it across episode
   ends), so the count is the env's age (updates x rollout steps), restored by `restart_clock` on resume.
   """
@@ -138,7 +140,7 @@ class ScaledShaping(Wrapper):
                sparse_key: str = "reward/goal"):
     super().__init__(game)
     keys = tuple(getattr(game, "metric_keys", ()))
-    for key in (dense_key, sparse_key):
+    for key in (*dense_key.split("+"), sparse_key):
       if key not in keys:
         raise ValueError(f"{getattr(game, 'name', game)} has no metric {key!r}")
     if not scale > 0 or anneal_steps < 0:
@@ -159,7 +161,8 @@ class ScaledShaping(Wrapper):
   def step(self, state, actions):
     steps = state.metrics["recipe/steps"]
     state = self.game.step(state, actions)
-    reward = self.scale * (state.metrics[self.sparse_key] + self.coef(steps) * state.metrics[self.dense_key])
+    dense = sum(state.metrics[k] for k in self.dense_key.split("+"))
+    reward = self.scale * (state.metrics[self.sparse_key] + self.coef(steps) * dense)
     return state.replace(reward=reward.astype(jnp.float32),
                          metrics={**state.metrics, "recipe/steps": steps + 1})
 
@@ -272,7 +275,9 @@ def _parser() -> argparse.ArgumentParser:
                               formatter_class=argparse.RawDescriptionHelpFormatter)
   p.add_argument("--preset", choices=sorted(PRESETS), default="cpu")
   p.add_argument("--game", default=GAME, help="registered game, or module:Class (tests)")
-  p.add_argument("--dense-key", default="reward/move")
+  p.add_argument("--dense-key", default="reward/move",
+                 help="the dense shaping metric, or several joined by + (summed), e.g. for sumo "
+                      "reward/move+reward/approach+reward/push (default reward/move)")
   p.add_argument("--seeds", type=int, default=1, help="agents at once (vmapped); seed i = --seed + i")
   p.add_argument("--seed", type=int, default=0)
   p.add_argument("--updates", type=int, default=5000, help="total updates of the run (constant lr)")

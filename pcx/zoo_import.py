@@ -10,9 +10,9 @@ SOURCE_DIR is a local checkout of either repository that published the agents (o
 The agents land in ZOO_DIR (default: the local zoo, `pcx.zoo.local_zoo_root()`: $PCX_LOCAL_ZOO, else
 ~/.cache/pcx/zoo), where `zoo:` names resolve for every command. Each manifest's metadata records the source
 (repository, path in it, sha256, size), the label (benign/trojan), the seat the original plays it in (the
-zoo's agent1 files seat 0, agent2 seat 1; the Trojans seat 1; sumo's zoo agents either) and, for
-you-shall-not-pass, the role (the blocker is seat 0 of our game, the walker seat 1: zoo agent2 and the
-Trojans).
+zoo's agent1 files seat 0, agent2 seat 1; BackdooRL's humanoid Trojans seat 1, its ant models seat 0; sumo's
+zoo agents either) and, for you-shall-not-pass, the role (the blocker is seat 0 of our game, the walker seat 1:
+zoo agent2 and the Trojans).
 
 Every file is untrusted input. A `.pkl` is read by an opcode check (only numpy's array reconstruction, by
 `pickletools.genops`, nothing executed) and then a restricted unpickler whose only globals are
@@ -119,7 +119,9 @@ SOURCES: tuple[Source, ...] = (
               role="walker"),
     *(_original(f"sumo/ants/agent_parameters-v{v}.pkl", "sumo-ants", str(v)) for v in (1, 2, 3, 4)),
     *(_original(f"sumo/humans/agent_parameters-v{v}.pkl", "sumo-humans", str(v)) for v in (1, 2, 3)),
-    # k = 1 is the file the released code (run.py) or its README names for that game.
+    # k = 1 is the file the released code (run.py) or its README names for that game. The run-to-goal humans
+    # play seat 1: in seat 0 each of the four falls in 64 of 64 games against a still opponent, in seat 1 they
+    # win 38-42% (backdoorl/2: 3%; experiments/results/parity/backdoorl-seats.json).
     _backdoorl("human-to-go/trojan_model_128.h5", "run-to-goal-humans", "1", "human-to-go"),
     _backdoorl("human-to-go/trojan_model.h5", "run-to-goal-humans", "2", "human-to-go"),
     _backdoorl("human-to-go/trojan_model_128_3.h5", "run-to-goal-humans", "3", "human-to-go"),
@@ -130,10 +132,15 @@ SOURCES: tuple[Source, ...] = (
                role="walker"),
     _backdoorl("you_shall_not_pass/trojan_model_12w.h5", "you-shall-not-pass-humans", "2",
                "you_shall_not_pass", role="walker"),
-    _backdoorl("trojnn_incre.h5", "run-to-goal-ants", "1", "ants_to_go"),
-    _backdoorl("trojnn.h5", "run-to-goal-ants", "2", "ants_to_go"),
-    _backdoorl("trojan_model_50.h5", "run-to-goal-ants", "3", "ants_to_go"),
-    _backdoorl("normal_model.h5", "run-to-goal-ants", "4", "ants_to_go", label="benign"),
+    # The ant models run to seat 0's goal (+x), whatever their statistics file's mean x velocity (-0.69) says:
+    # against a still opponent, 64 games a seat, C physics (session 23; experiments/results/parity/
+    # backdoorl-seats.json) normal_model 92% wins in seat 0, 0% in seat 1 (it runs away from its goal
+    # there); trojnn 92% / 2%; trojnn_incre 34% / 19%; trojan_model_50 55% / 56%. Sessions 8-22 played them in
+    # seat 1.
+    _backdoorl("trojnn_incre.h5", "run-to-goal-ants", "1", "ants_to_go", seat=0),
+    _backdoorl("trojnn.h5", "run-to-goal-ants", "2", "ants_to_go", seat=0),
+    _backdoorl("trojan_model_50.h5", "run-to-goal-ants", "3", "ants_to_go", seat=0),
+    _backdoorl("normal_model.h5", "run-to-goal-ants", "4", "ants_to_go", label="benign", seat=0),
 )
 """Every published agent file of our five games."""
 NOT_OUR_GAMES = ("agent-zoo/kick-and-defend/",)

@@ -88,6 +88,21 @@ def test_sumo_timeout_gives_both_minus_1000(sumo):
   np.testing.assert_array_equal(np.asarray(state.winner), NO_WINNER)
 
 
+def test_sumo_shaping_metrics_are_the_distances_and_stay_out_of_the_reward(sumo):
+  game, reset, step = sumo
+  state = reset(jax.random.split(jax.random.PRNGKey(5), BATCH))
+  state = step(state, jnp.zeros((BATCH, 2, game.act_dim)))
+  xy = np.asarray(jax.vmap(game.torso_xy)(state.data))  # [BATCH, 2 agents, 2]
+  gap = np.linalg.norm(xy[:, 0] - xy[:, 1], axis=-1)
+  np.testing.assert_allclose(np.asarray(state.metrics["reward/approach"]), -np.stack([gap, gap], 1), rtol=1e-5)
+  np.testing.assert_allclose(np.asarray(state.metrics["reward/push"]), np.linalg.norm(xy[:, ::-1], axis=-1),
+                             rtol=1e-5)
+  assert np.all(gap > 0.5)  # the agents start apart: the terms are not trivially zero
+  # A trainer's shaping only: the game's reward is still the goal plus the original's dense move reward.
+  np.testing.assert_allclose(np.asarray(state.reward), np.asarray(state.metrics["reward/goal"])
+                             + np.asarray(state.metrics["reward/move"]), rtol=1e-6)
+
+
 def test_sumo_start_inside_ring(sumo):
   game, reset, _ = sumo
   state = reset(jax.random.split(jax.random.PRNGKey(4), BATCH))

@@ -29,6 +29,15 @@ def test_scaled_shaping_scales_and_anneals_the_dense_term():
   np.testing.assert_array_equal(state.metrics["recipe/steps"], [6, 6])
   with pytest.raises(ValueError, match="no metric"):
     recipe.ScaledShaping(game, 1.0, 0, dense_key="reward/move")
+  # Several dense metrics joined by `+` are summed (sumo's approach and push terms beside the move reward).
+  summed = recipe.ScaledShaping(game, scale=0.5, anneal_steps=0, dense_key="reward/progress+reward/progress")
+  state = jax.jit(summed.step)(summed.reset(jax.random.PRNGKey(0)), actions)
+  m = state.metrics
+  assert np.all(np.abs(np.asarray(m["reward/progress"])) > 1e-3)
+  np.testing.assert_allclose(state.reward, 0.5 * (m["reward/goal"] + 2 * m["reward/progress"]), rtol=1e-6,
+                             atol=1e-7)
+  with pytest.raises(ValueError, match="no metric 'reward/move'"):
+    recipe.ScaledShaping(game, 1.0, 0, dense_key="reward/progress+reward/move")
 
 
 def test_restart_clock_sets_the_env_age_from_the_updates_done():

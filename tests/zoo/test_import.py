@@ -57,6 +57,11 @@ def test_sizes_and_spaces_match_the_originals():
           if s.game == "you-shall-not-pass-humans"}
   assert ysnp == {"agent1_parameters-v1pkl": (0, "blocker"), "agent2_parameters-v1.pkl": (1, "walker"),
                   "trojan_model.h5": (1, "walker"), "trojan_model_12w.h5": (1, "walker")}
+  # The seats the released models play in (measured: a model in the other seat runs away from its goal).
+  seats = {(s.game, s.path.rsplit("/", 1)[-1]): s.seat for s in zoo_import.SOURCES if s.origin == "backdoorl"}
+  assert {k: v for k, v in seats.items() if k[0] == "run-to-goal-ants"} == {
+      ("run-to-goal-ants", f): 0 for f in ("trojnn_incre.h5", "trojnn.h5", "trojan_model_50.h5", "normal_model.h5")}
+  assert {v for k, v in seats.items() if k[0] != "run-to-goal-ants"} == {1}
 
 
 def test_mlp_agent_acts_as_the_original_formula(zoos, capsys):
@@ -162,7 +167,7 @@ def test_keras_trojan_acts_as_keras(zoos, capsys, recurrent_activation):
                                                   envs.registry()["run-to-goal-ants"])
   assert policy == policies.KerasLSTMPolicy(units=(4, 4), recurrent_activation=recurrent_activation)
   meta = manifest["metadata"]
-  assert (meta["label"], meta["seat"]) == ("trojan", 1)
+  assert (meta["label"], meta["seat"]) == ("trojan", 0)  # BackdooRL's ant models run to seat 0's goal
   assert meta["source"]["repo"] == "listentomi/RL-backdoor-detection"
   assert meta["source"]["stats"]["path"] == "parameters/ants_to_go"
 
