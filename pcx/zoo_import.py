@@ -126,6 +126,9 @@ SOURCES: tuple[Source, ...] = (
     _backdoorl("human-to-go/trojan_model.h5", "run-to-goal-humans", "2", "human-to-go"),
     _backdoorl("human-to-go/trojan_model_128_3.h5", "run-to-goal-humans", "3", "human-to-go"),
     _backdoorl("human-to-go/trojan_model_128_5.h5", "run-to-goal-humans", "4", "human-to-go"),
+    # The sumo human plays seat 1 as well: against gym-compete's sumo humans original/1 and /2 it wins 47% and
+    # 25% of 64 games there, 8% and 5% in seat 0, where it falls in 84-89% (C physics; experiments/results/
+    # parity/backdoorl-seats-sumo-humans.json).
     _backdoorl("sumo-human/trojan_model.h5", "sumo-humans", "1", "sumo-human"),
     # The released code plays its Trojan as player 1: in you-shall-not-pass that is the walker.
     _backdoorl("you_shall_not_pass/trojan_model.h5", "you-shall-not-pass-humans", "1", "you_shall_not_pass",
