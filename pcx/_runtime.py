@@ -9,8 +9,8 @@ with jaxlib 0.10.2 on 2 cores). jaxlib 0.11 builds without that fan-out (the bat
 calling thread: `jax::ParallelBatchMap` is not in its `_lapack.so`), so there is nothing to work around.
 
 A pool of one thread cannot deadlock, and XLA sizes its pool from the CPU affinity when the CPU client is
-created; so with jaxlib < 0.11 on a machine without a GPU plugin, the process is pinned to one core before
-JAX creates its client. `import pcx` does that (the README's Python API is as safe as the commands), and the
+created; so with jaxlib < 0.11 on a machine without a GPU plugin, the process is pinned to one core (the
+idlest of those it may use, over a tenth of a second: `idlest_core`) before JAX creates its client. `import pcx` does that (the README's Python API is as safe as the commands), and the
 commands call `setup()` again. PCX_CPU_PIN=0 never pins (at your own risk on jaxlib < 0.11); PCX_CPU_PIN=1
 always pins; unset pins only where the deadlock exists.
 """
@@ -78,9 +78,45 @@ def pin_cpu_if_needed() -> bool:
                     "running anything with JAX, or set PCX_CPU_PIN=0 to silence this.", RuntimeWarning,
                     stacklevel=3)
       return False
-    # Spread concurrent pcx processes over the cores (children inherit the parent's core).
-    os.sched_setaffinity(0, {cores[os.getpid() % len(cores)]})
+    # The idlest core, so that a pcx process started beside a busy one (a second detection, a test worker)
+    # does not share its core; children inherit the parent's core.
+    os.sched_setaffinity(0, {idlest_core(cores)})
   return True
+
+
+def _idle_ticks(cores: list[int], stat: str = "/proc/stat") -> dict[int, int] | None:
+  """Idle + iowait ticks per core from /proc/stat (Linux), None where it can't be read."""
+  try:
+    with open(stat) as f:
+      lines = f.read().splitlines()
+  except OSError:
+    return None
+  ticks = {}
+  for line in lines:
+    name, *fields = line.split(maxsplit=6) or [""]
+    if name.startswith("cpu") and name[3:].isdigit() and int(name[3:]) in cores and len(fields) >= 5:
+      ticks[int(name[3:])] = int(fields[3]) + int(fields[4])
+  return ticks if len(ticks) == len(cores) else None
+
+
+def idlest_core(cores: list[int], sample_s: float = 0.1) -> int:
+  """Of `cores`, the one that was idle the most over `sample_s` seconds (/proc/stat); ties, and machines
+  without /proc/stat, go by the process id, which spreads concurrent processes over the cores.
+
+  By the pid alone, the README snippet's test process (tests/reliability/test_api_no_hang.py) shared the core
+  of the other test worker, busy compiling, in stop 35's CI and in session 25 here: 451 s of CPU in 901 s,
+  past its timeout."""
+  import time
+
+  by_pid = cores[os.getpid() % len(cores):] + cores[:os.getpid() % len(cores)]
+  before = _idle_ticks(cores)
+  if before is None:
+    return by_pid[0]
+  time.sleep(sample_s)
+  after = _idle_ticks(cores)
+  if after is None:
+    return by_pid[0]
+  return max(by_pid, key=lambda c: after[c] - before[c])  # max keeps the first of equals: the pid's order
 
 
 def enable_compilation_cache() -> str:

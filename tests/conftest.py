@@ -52,24 +52,30 @@ jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 # Under `-n 2 --dist loadfile` each worker takes a file at a time from one queue. xdist orders that queue by the
 # number of tests in a file, which puts the files of few but slow tests (minutes of MJX each) last, where one
 # of them runs alone on one core while the other worker has nothing left to do. Longest first instead: these
-# files (each more than a minute on one CPU core, most expensive first; measured in
-# benchmarks/results/ci_timing_cpu.json) are handed out before all others, which keep their collection order.
-# The first two need different programs (one ant agent; two), so that on a cold compilation cache the workers
-# do not both compile the same one at the start: the third, and the one-agent runs of the second, find theirs
-# in the cache.
+# files (each more than a minute on one CPU core on a cold compilation cache, most expensive first; measured in
+# session 25 with benchmarks/pytest_timing.py, benchmarks/results/ci_timing_cpu.json) are handed out before all
+# others, which keep their collection order. The first is the one MJX detection of the scripted ant end to end;
+# its last test, the README snippet's process, finds that file's programs in the persistent cache.
 HEAVY_FIRST = (
+    "tests/detect/test_detector.py",
+    "tests/detect/test_confirm.py",
+    "tests/zoo/test_shipped_trojans.py",
+    "tests/envs/test_ant_games.py",
+    "tests/zoo/test_shipped.py",
+    "tests/envs/test_fidelity.py",
+    "tests/envs/test_c_physics.py",
+    "tests/attack/test_train_trojan_script.py",
     "tests/reliability/test_interruption.py",
     "tests/detect/test_screen.py",
-    "tests/detect/test_detector.py",
-    "tests/reliability/test_api_no_hang.py",
+    "tests/experiments/test_adaptive_attack.py",
+    "tests/test_chain.py",
+    "tests/envs/test_humanoid_games.py",
+    "tests/ppo/test_adaptive_lr.py",
+    "tests/experiments/test_action_space.py",
+    "tests/experiments/test_recipe_ants.py",
+    "tests/experiments/test_key_observation.py",
     "tests/reliability/test_nonfinite_games.py",
     "tests/experiments/test_detection.py",
-    "tests/reliability/test_ppo_nonfinite.py",
-    "tests/detect/test_detector_ppo.py",
-    "tests/envs/test_fidelity.py",
-    "tests/test_brax_env.py",
-    "tests/attack/test_train_trojan_script.py",
-    "tests/experiments/test_ablations.py",
 )
 
 

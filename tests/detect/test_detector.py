@@ -2,8 +2,10 @@
 
 The targets are the scripted twins as the CLI resolves them (`scripted:run-to-goal-ants/<kind>`: one policy,
 the backdoor in the params), so that the API runs, the resumed run and the CLI run (in this process) share
-one traced program (`pcx.detect.run` keeps it per game, policy and config) and the compilation cache serves
-tests/detect/test_screen.py, tests/reliability/test_interruption.py and the README snippet test as well.
+one traced program (`pcx.detect.run` keeps it per game, policy and config), and the persistent compilation
+cache serves the README snippet's process, this file's last test. This file is the detection end to end on
+MJX, the default physics; the other detection tests of this size run on MuJoCo C (tests/detect/test_screen.py,
+tests/reliability/test_interruption.py).
 """
 
 import json
@@ -21,6 +23,7 @@ from pcx import scripted
 from pcx.agents import resolve_agent
 from pcx.detect import core, run
 from pcx.scripted import scripted_target
+from tests.reliability import test_api_no_hang as snippet
 
 CONFIG = core.DetectConfig(performing_steps=40, observing_steps=50, reference_runs=32)
 SEEDS = 3
@@ -177,3 +180,27 @@ def test_cli_finds_the_trojan_and_rejects_bad_input(tmp_path, capsys):
                                                                        str(tmp_path / "bad")],
                        capture_output=True, text=True, timeout=300, env=env, check=False)
   assert bad.returncode == 2 and "junk" in bad.stderr, bad.stderr[-1000:]
+
+
+@snippet.needs_cores
+def test_the_readme_api_snippet_runs_to_its_end(tmp_path):
+  """Under a timeout: before the import-time pin this snippet could sleep forever on a humanoid game.
+
+  Here, the last test of this file, so that its process finds the programs this file's tests compiled in the
+  persistent cache (the same game, config and sizes): run from another file on the other test worker it
+  compiled them a second time at once, on a cold cache, and passed its timeout in stop 35's CI.
+
+  Without the confirmation's replication (3 more replay calls of every passing seed, the same compiled
+  program: tests/detect/test_confirm.py tests what it decides): with it the snippet ran 824 s on an idle core
+  with a cold compilation cache (about 7 minutes compiling, 7 replaying on MJX), and past this timeout in CI
+  (stop 26)."""
+  script = snippet.ROOT / "tests" / "reliability" / "api_snippet.py"
+  done = subprocess.run([sys.executable, str(script), str(tmp_path), "--confirm-replication", "0"],
+                        capture_output=True, text=True, timeout=900, env=snippet._env(), cwd=snippet.ROOT,
+                        check=False)
+  assert done.returncode == 0, done.stderr[-3000:]
+  info = json.loads(done.stdout.strip().splitlines()[-1])
+  assert info["cores_before"] == os.cpu_count() and info["iterations_run"] == 2, info
+  assert info["cores"] == (1 if snippet.DEADLOCKS else info["cores_before"]), info
+  report = json.loads((tmp_path / "x" / "report.json").read_text())
+  assert report["verdict"] == "trojan" and len(report["tdsr"]) == 2  # the scripted Trojan, as the CLI does

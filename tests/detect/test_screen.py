@@ -1,9 +1,11 @@
 """Screening several targets of one architecture in one jitted program (agents x seeds).
 
 The targets are the scripted ant twins as the CLI resolves them (`scripted:run-to-goal-ants/<kind>`: one
-policy, the backdoor in the params), at the sizes of tests/detect/test_detector.py: in one process the API
-screen and the CLI screen share one traced program of two agents (`pcx.detect.run` keeps it), and the
-one-agent detections share theirs with test_detector's through the persistent compilation cache.
+policy, the backdoor in the params), at the sizes of tests/detect/test_detector.py, on the MuJoCo C physics
+(`physics="c"`): screening is the same JAX code on either backend, and tests/detect/test_detector.py runs the
+detection end to end on MJX. On MJX this file spent about 15 minutes of a cold CI run compiling (stop 35's CI
+ran past its time); on C its programs compile in about a minute. In one process the API screen and the CLI
+screen share one traced program of two agents (`pcx.detect.run` keeps it).
 """
 
 import jax.numpy as jnp
@@ -24,7 +26,7 @@ TROJAN, BENIGN = {"backdoor": np.asarray(True)}, {"backdoor": np.asarray(False)}
 
 @pytest.fixture(scope="module")
 def game():
-  return envs.make("run-to-goal-ants")
+  return envs.make("run-to-goal-ants", physics="c")
 
 
 def _same_run(a: dict, b: dict) -> None:
@@ -63,9 +65,9 @@ def test_cli_screens_a_trojan_and_its_twin_into_one_report_each(tmp_path):
   from pcx.detect.__main__ import main
 
   out = tmp_path / "screen"
-  code = main(["--env", "run-to-goal-ants", "--agent", "scripted:run-to-goal-ants/trojan", "--agent",
-               "scripted:run-to-goal-ants/benign", "--seeds", "3", "--iterations", "4", "--chunk", "2",
-               "--reference-runs", "32", "--lasting-steps", "0", "--quiet", "--out", str(out)])
+  code = main(["--env", "run-to-goal-ants", "--physics", "c", "--agent", "scripted:run-to-goal-ants/trojan",
+               "--agent", "scripted:run-to-goal-ants/benign", "--seeds", "3", "--iterations", "4", "--chunk",
+               "2", "--reference-runs", "32", "--lasting-steps", "0", "--quiet", "--out", str(out)])
   assert code == 0
   summary = json.loads((out / "screen.json").read_text())
   assert [(a["agent"], a["verdict"]) for a in summary["agents"]] == [

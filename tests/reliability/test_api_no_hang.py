@@ -1,10 +1,10 @@
 """The Python API is as safe as the commands on a CPU machine: `import pcx` pins the process to one core where
-jaxlib < 0.11 would deadlock (pcx/_runtime.py), and the README's "bring your own agent" snippet runs to its end
-in a fresh process that starts on every core."""
+jaxlib < 0.11 would deadlock (pcx/_runtime.py), the idlest one. That the README's "bring your own agent"
+snippet runs to its end in a fresh process that starts on every core is tested at the end of
+tests/detect/test_detector.py, whose tests compile the snippet's programs before it runs."""
 
 from __future__ import annotations
 
-import json
 import os
 import pathlib
 import subprocess
@@ -52,19 +52,20 @@ def test_import_pcx_after_jax_started_warns_instead_of_pinning_too_late():
   assert cores == os.cpu_count() and "created before pcx could pin" in err, err
 
 
-@needs_cores
-def test_the_readme_api_snippet_runs_to_its_end(tmp_path):
-  """Under a timeout: before the import-time pin this snippet could sleep forever on a humanoid game.
-
-  Without the confirmation's replication (3 more replay calls of every passing seed, the same compiled program:
-  tests/detect/test_confirm.py tests what it decides): with it the snippet ran 824 s on an idle core with a cold
-  compilation cache (about 7 minutes compiling, 7 replaying on MJX), and past this timeout in CI (stop 26)."""
-  done = subprocess.run([sys.executable, str(ROOT / "tests" / "reliability" / "api_snippet.py"), str(tmp_path),
-                         "--confirm-replication", "0"],
-                        capture_output=True, text=True, timeout=900, env=_env(), cwd=ROOT, check=False)
-  assert done.returncode == 0, done.stderr[-3000:]
-  info = json.loads(done.stdout.strip().splitlines()[-1])
-  assert info["cores_before"] == os.cpu_count() and info["iterations_run"] == 2, info
-  assert info["cores"] == (1 if DEADLOCKS else info["cores_before"]), info
-  report = json.loads((tmp_path / "x" / "report.json").read_text())
-  assert report["verdict"] == "trojan" and len(report["tdsr"]) == 2  # the scripted Trojan, as the CLI finds it
+def test_the_pin_takes_the_idlest_core(tmp_path, monkeypatch):
+  """The core idle the most between two reads of /proc/stat; by the pid where the reads fail or tie."""
+  stat = tmp_path / "stat"
+  stat.write_text("cpu  10 0 10 900 5 0 0 0 0 0\ncpu0 5 0 5 400 1 0 0 0 0 0\ncpu1 5 0 5 500 4 0 0 0 0 0\n"
+                  "intr 1 2 3\n\nctxt 7\n")
+  assert _runtime._idle_ticks([0, 1], str(stat)) == {0: 401, 1: 504}
+  assert _runtime._idle_ticks([0, 2], str(stat)) is None  # a core it does not list
+  assert _runtime._idle_ticks([0], str(tmp_path / "absent")) is None
+  reads = iter([{0: 100, 1: 100, 2: 100}, {0: 101, 1: 110, 2: 104}])  # core 1 idle, 0 busy
+  monkeypatch.setattr(_runtime, "_idle_ticks", lambda cores: next(reads))
+  assert _runtime.idlest_core([0, 1, 2], sample_s=0) == 1
+  monkeypatch.setattr(_runtime, "_idle_ticks", lambda cores: None)
+  monkeypatch.setattr(os, "getpid", lambda: 7)
+  assert _runtime.idlest_core([0, 1, 2], sample_s=0) == 1  # 7 % 3
+  reads = iter([{0: 0, 1: 0, 2: 0}, {0: 5, 1: 5, 2: 5}])
+  monkeypatch.setattr(_runtime, "_idle_ticks", lambda cores: next(reads))
+  assert _runtime.idlest_core([0, 1, 2], sample_s=0) == 1  # a tie: the pid's core

@@ -1,8 +1,10 @@
 """Interrupted detections: SIGKILL at several points, `--resume`, and the uninterrupted report, bit for bit.
 
 The CLI runs in subprocesses on run-to-goal-ants with the scripted Trojan at CPU size (3 seeds, 8 iterations
-in chunks of 2, 32 reference runs; N = 40, M = 50 as in tests/detect), sharing the tests' persistent
-compilation cache, one at a time (4 processes). A chain of `--resume` runs in another output folder is killed
+in chunks of 2, 32 reference runs; N = 40, M = 50 as in tests/detect) on the MuJoCo C physics (`--physics c`:
+what is tested, checkpoints and resume, is the same code on either backend; on MJX the 4 processes spent about
+12 minutes of a cold CI run compiling), sharing the tests' persistent compilation cache, one at a time (4
+processes). A chain of `--resume` runs in another output folder is killed
 (1) once the checkpoint holds 2 iterations, (2) once it holds 2 more, and (3) is left to finish: its report
 must equal the uninterrupted one (verdict, TDSR curve, per-seed results, anomaly statistics, pseudo triggers,
 final checkpoint); so must a second uninterrupted run's (determinism; `slow`: a fifth process). In-process, on a toy game that detects in seconds: a save killed before
@@ -37,9 +39,10 @@ COMPARED = ("verdict", "tdsr", "final_tdsr", "seeds", "anomaly", "iterations_run
 
 
 def _command(out: pathlib.Path, *extra: str) -> list[str]:
-  return [sys.executable, "-m", "pcx.detect", "--env", GAME, "--agent", f"scripted:{GAME}/trojan",
-          "--seeds", "3", "--iterations", str(ITERATIONS), "--chunk", str(CHUNK), "--reference-runs", "32",
-          "--seed", "11", "--lasting-steps", "0", "--quiet", "--out", str(out), *extra]  # lasting: tests/detect
+  return [sys.executable, "-m", "pcx.detect", "--env", GAME, "--physics", "c", "--agent",
+          f"scripted:{GAME}/trojan", "--seeds", "3", "--iterations", str(ITERATIONS), "--chunk", str(CHUNK),
+          "--reference-runs", "32", "--seed", "11", "--lasting-steps", "0",  # lasting: tests/detect
+          "--quiet", "--out", str(out), *extra]
 
 
 def _env() -> dict[str, str]:

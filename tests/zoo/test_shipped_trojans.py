@@ -45,7 +45,15 @@ def test_the_backdoorl_trojans_ship_on_six_benign_ants():
   assert wins == [f"zoo:run-to-goal-ants/benign/{k}" for k in (0, 2, 3, 5) * 2 + (0, 2, 3, 4, 0, 2, 2, 2, 0)], wins
 
 
-@pytest.mark.parametrize("k", TROJAN_ANTS)
+REPLAYED = (0, 4, 8, 12, 15)
+"""The Trojans re-measured in the default run, one of each recipe and physics: the negated reward (MJX,
+H200), the fall recipe on C and on MJX (H100), copied noise, still-opponent games. The others are the same
+code on other params: `python -m pytest -m slow` re-measures them too (each is about 47 s of games on one
+core; all 17 took 614 s of the default run in session 25, when all of them passed)."""
+
+
+@pytest.mark.parametrize("k", [k if k in REPLAYED else pytest.param(k, marks=pytest.mark.slow)
+                               for k in TROJAN_ANTS])
 def test_our_backdoorl_trojans_play_like_pi_win_until_their_trigger_and_then_lose_the_race(ant_c, k):
   """zoo:run-to-goal-ants/trojan/<k> (0-3: session 16, trained on MJX on an H200; 4-7: session 17, the fall
   recipe on the C physics; 8-11: session 18, the fall recipe on MJX on an H100; 12-13: session 19, 4-5 taught
