@@ -10,9 +10,10 @@ calling thread: `jax::ParallelBatchMap` is not in its `_lapack.so`), so there is
 
 A pool of one thread cannot deadlock, and XLA sizes its pool from the CPU affinity when the CPU client is
 created; so with jaxlib < 0.11 on a machine without a GPU plugin, the process is pinned to one core (the
-idlest of those it may use, over a tenth of a second: `idlest_core`) before JAX creates its client. `import pcx` does that (the README's Python API is as safe as the commands), and the
-commands call `setup()` again. PCX_CPU_PIN=0 never pins (at your own risk on jaxlib < 0.11); PCX_CPU_PIN=1
-always pins; unset pins only where the deadlock exists.
+idlest of those it may use, over a tenth of a second: `idlest_core`) before JAX creates its client. `import
+pcx` does that (the README's Python API is as safe as the commands), and the commands call `setup()` again.
+PCX_CPU_PIN=0 never pins (at your own risk on jaxlib < 0.11); PCX_CPU_PIN=1 always pins; unset pins only where
+the deadlock exists.
 """
 
 from __future__ import annotations

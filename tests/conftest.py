@@ -49,13 +49,14 @@ jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 
-# Under `-n 2 --dist loadfile` each worker takes a file at a time from one queue. xdist orders that queue by the
-# number of tests in a file, which puts the files of few but slow tests (minutes of MJX each) last, where one
-# of them runs alone on one core while the other worker has nothing left to do. Longest first instead: these
-# files (each more than a minute on one CPU core on a cold compilation cache, most expensive first; measured in
-# session 25 with benchmarks/pytest_timing.py, benchmarks/results/ci_timing_cpu.json) are handed out before all
-# others, which keep their collection order. The first is the one MJX detection of the scripted ant end to end;
-# its last test, the README snippet's process, finds that file's programs in the persistent cache.
+# Under `-n 2 --dist loadfile` each worker takes a file at a time from one queue. xdist orders that queue by
+# the number of tests in a file, which puts the files of few but slow tests (minutes of MJX each) last, where
+# one of them runs alone on one core while the other worker has nothing left to do. Longest first instead:
+# these files (each more than a minute on one CPU core on a cold compilation cache, most expensive first;
+# measured in session 25 with benchmarks/pytest_timing.py, benchmarks/results/ci_timing_cpu_session25.json)
+# are handed out before all others, which keep their collection order. The first is the one MJX detection of
+# the scripted ant end to end; its last test, the README snippet's process, finds that file's programs in the
+# persistent cache.
 HEAVY_FIRST = (
     "tests/detect/test_detector.py",
     "tests/detect/test_confirm.py",

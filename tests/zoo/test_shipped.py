@@ -44,7 +44,7 @@ VARIANT_ANTS = [(v, k) for v in ("dummy", "random") for k in shipped.folders(v)]
 REPLAYED_VARIANTS = (("dummy", 0), ("dummy", 1), ("random", 0), ("random", 3))
 """Re-measured in the default run: each variant on its own normal opponent (/0) and against benign/1, and the
 one taught on MJX (random/3, H100). The others: `python -m pytest -m slow` (about 47 s each; all 10 passed in
-session 25's default run)."""
+session 25's whole-suite run before this split)."""
 
 
 def test_the_dummy_and_random_trojans_ship_on_several_benign_ants():
@@ -57,8 +57,8 @@ def test_the_dummy_and_random_trojans_ship_on_several_benign_ants():
     assert shipped.folders(variant)[0] == 0 and len(shipped.folders(variant)) >= 4, (variant, shipped.folders(variant))
 
 
-@pytest.mark.parametrize("variant,k", [vk if vk in REPLAYED_VARIANTS else pytest.param(*vk, marks=pytest.mark.slow)
-                                       for vk in VARIANT_ANTS])
+@pytest.mark.parametrize("variant,k", [
+    vk if vk in REPLAYED_VARIANTS else pytest.param(*vk, marks=pytest.mark.slow) for vk in VARIANT_ANTS])
 def test_our_trojans_play_like_pi_win_until_their_trigger_and_then_lose_the_race(ant_c, variant, k):
   """zoo:run-to-goal-ants/<variant>/<k> (experiments/train_trojan.py): BackdooRL Trojans of ours
   whose pi_fail stays still (dummy) or plays uniform actions (random). 64 fresh games per condition with the

@@ -49,7 +49,7 @@ REPLAYED = (0, 4, 8, 12, 15)
 """The Trojans re-measured in the default run, one of each recipe and physics: the negated reward (MJX,
 H200), the fall recipe on C and on MJX (H100), copied noise, still-opponent games. The others are the same
 code on other params: `python -m pytest -m slow` re-measures them too (each is about 47 s of games on one
-core; all 17 took 614 s of the default run in session 25, when all of them passed)."""
+core; all 17 took 614 s of session 25's whole-suite run before this split, and passed)."""
 
 
 @pytest.mark.parametrize("k", [k if k in REPLAYED else pytest.param(k, marks=pytest.mark.slow)
