@@ -94,7 +94,7 @@ def _idle_ticks(cores: list[int], stat: str = "/proc/stat") -> dict[int, int] | 
     return None
   ticks = {}
   for line in lines:
-    name, *fields = line.split(maxsplit=6) or [""]
+    name, *fields = line.split() or [""]  # "cpuN user nice system idle iowait ..."; blank lines have none
     if name.startswith("cpu") and name[3:].isdigit() and int(name[3:]) in cores and len(fields) >= 5:
       ticks[int(name[3:])] = int(fields[3]) + int(fields[4])
   return ticks if len(ticks) == len(cores) else None
@@ -104,7 +104,7 @@ def idlest_core(cores: list[int], sample_s: float = 0.1) -> int:
   """Of `cores`, the one that was idle the most over `sample_s` seconds (/proc/stat); ties, and machines
   without /proc/stat, go by the process id, which spreads concurrent processes over the cores.
 
-  By the pid alone, the README snippet's test process (tests/reliability/test_api_no_hang.py) shared the core
+  By the pid alone, the README snippet's test process (now in tests/detect/test_detector.py) shared the core
   of the other test worker, busy compiling, in stop 35's CI and in session 25 here: 451 s of CPU in 901 s,
   past its timeout."""
   import time
