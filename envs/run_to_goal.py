@@ -22,6 +22,11 @@ Physics changes for MJX, against the original scene:
   env steps of random actions at 0.01 (max |qvel| 22), while 1 Newton iteration blew up in 98 % of the envs with
   Euler and implicitfast alike, 2 iterations in 0.2-0.6 %: the instability envs/README.md reports for Euler comes
   from an unconverged solver, not from the integrator.
+  Against the other zoo ant the pruned pairs do show (4096 games, the original's rules on each model): the
+  seat-0 ant wins 46.8 % on ours, 42.8 % in the reference; the thighs meeting the other ant's torso, shins and
+  thighs (91 pairs) bring it to 43.4 %, thigh-thigh pairs alone (51) to 45.5 %, at 1.19x the env step on an
+  H100 for the 51 (experiments/results/parity/README.md, session 26). Kept at 35: our full game is within 7-8
+  points of the reference in those rows at 1024 games; `SceneSpec.cross_extra` adds such pairs.
 - Humanoids (also used by you-shall-not-pass and sumo): 8 contact geoms each (chest, butt, shins, feet, hands)
   with the ground (condim 3) and with the other's 8 (condim 1, frictionless as the original): 80 pairs against
   the original's 609. Head, waists, thighs and arm capsules, goal lines and self-collisions do not collide.
@@ -31,6 +36,10 @@ Physics changes for MJX, against the original scene:
   MuJoCo C with the same options, 256 envs: 0 non-finite), while RK4 stepped 5x slower (99 vs 19 ms an env step
   at batch 8) and compiled 2x slower (49 vs 25 s). MuJoCo's Euler integrates joint damping implicitly, and the
   humanoid's stiff, damped joints at dt 0.003 are well inside its stable range.
+  Where two humanoids meet, Euler is not the original: run-to-goal humans against each other fall in 64 % of
+  1024 games on ours against 48 % in the reference, and RK4 on our model matches the reference (43 % of 512),
+  while the solver, the pruned pairs and Euler's implicit damping do not move it; RK4 costs 3.70x the env step
+  on an H100 at batch 16384, so the humanoids stay on Euler (experiments/results/parity/README.md, session 26).
 - Kept on purpose: Euler (not RK4; ants at half the original's dt), Newton with few iterations (not PGS 1000),
   the pruned contact pairs above, and the 500-step episode limit (the original has none). Measured against the
   reference with the zoo humanoid (MuJoCo C, 128 games against a still opponent): pruning the humanoids' ground

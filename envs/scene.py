@@ -60,6 +60,10 @@ class SceneSpec:
   """Geoms beyond class ``contact`` that meet the other agent (not the ground): every geom of the contact class
   and of this list of one agent is paired with every such geom of the other (you-shall-not-pass: the blocker
   stops the walker with its arms, waist and head too)."""
+  cross_extra: tuple[tuple[tuple[str, ...], tuple[str, ...]], ...] = ()
+  """More pairs across the agents, each (agent 0's geoms, agent 1's geoms): every geom of the first meets every
+  geom of the second, beyond the contact-class rectangle (the ants: thigh against thigh, 16 pairs; pairs
+  already built are not repeated)."""
 
 
 def _prefix_names(elem: ET.Element, prefix: str) -> None:
@@ -197,10 +201,12 @@ def build_xml(spec: SceneSpec) -> str:
       ET.SubElement(contact, "pair", geom1="ground", geom2=f"agent{i}/{g}", condim="3",
                     friction="1 1 0.005 0.0001 0.0001", margin=repr(margins[g]))
   cross = contact_geoms + [g for g in spec.cross_geoms if g not in contact_geoms]
-  for g0 in cross:
-    for g1 in cross:
-      ET.SubElement(contact, "pair", geom1=f"agent0/{g0}", geom2=f"agent1/{g1}",
-                    condim=str(spec.agent_agent_condim), margin=repr(max(margins[g0], margins[g1])))
+  across = [(g0, g1) for g0 in cross for g1 in cross]
+  for side0, side1 in spec.cross_extra:
+    across += [(g0, g1) for g0 in side0 for g1 in side1 if (g0, g1) not in across]
+  for g0, g1 in across:
+    ET.SubElement(contact, "pair", geom1=f"agent0/{g0}", geom2=f"agent1/{g1}",
+                  condim=str(spec.agent_agent_condim), margin=repr(max(margins[g0], margins[g1])))
   ET.indent(scene)
   return ET.tostring(scene, encoding="unicode")
 

@@ -17,12 +17,15 @@ Every variant is one MuJoCo C model played with the original's rules in numpy (`
   `pruned` (the ref's collisions cut to ours by contype/conaffinity: only the torso and shins (ants) or our
   contact geoms (humanoids) touch the ground and the other agent, no self-collision, goal lines inert),
   `noself` (ref: no self-collision), `groundpruned` (ref: only the contact geoms touch the ground),
-  `crosspruned` (ref: only the contact geoms touch across the agents), `cross=A0:A1` (ref, humanoids: agent 0's
+  `crosspruned` (ref: only the contact geoms touch across the agents), `cross=A0:A1` (ref: agent 0's
   geoms A0 meet agent 1's A1 across the agents, each `all` or a comma list of `contact` and the groups of
-  `HUMAN_GROUPS`; several rectangles joined by `;`), `allcontacts` (ours: every geom
+  `HUMAN_GROUPS` / `ANT_GROUPS`; several rectangles joined by `;`), `allcontacts` (ours: every geom
   collides with the ground, the other agent and its own non-adjacent bodies, as the original, the explicit
-  pairs kept), `implicitfast`, `dt/2` and `dt/4` (the timestep halved or quartered, the frame skip doubled or
-  quadrupled: the same env step).
+  pairs kept), `noextra` (ours without the pairs of `SceneSpec.cross_extra`: the ants' thigh-thigh pairs),
+  `extra=A0:A1` (ours: `SceneSpec.cross_extra` set to these rectangles, each side a comma list of `contact` and
+  `OUR_ANT_GROUPS` names, rectangles joined by `;`),
+  `implicitfast`, `noeulerdamp` (Euler without its implicit joint damping), `dt/2` and `dt/4` (the timestep halved or quartered, the frame skip doubled or
+  quadrupled: the same env step), `dt=T:K` (timestep T, frame skip K: keep T x K the game's env step).
 
 Each variant plays `--games` games of A against B from the same seeded starts (`default_rng([seed, i])`) and
 action keys: rates differ between variants by the physics only, and by the chaos it amplifies. Writes
@@ -34,6 +37,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import dataclasses
 import json
 import math
 import pathlib
@@ -48,18 +52,14 @@ DEFAULT_OUT = pathlib.Path(__file__).resolve().parent / "results" / "parity"
 
 
 def contact_geoms(game_name: str) -> set[str]:
-  """Names (after `agent<i>/`) of the geoms our scene lets collide, read off our model's explicit pairs. The
-  original's geoms of the same bodies carry other names for the ant (ours: torso, *_shin; the original's:
-  torso_geom, *_ankle_geom) and the same for the humanoid."""
+  """Names (after `agent<i>/`) of the geoms our scene lets collide as a block: its contact class and
+  `SceneSpec.cross_geoms` (not the `cross_extra` rectangles). The original's geoms of the same bodies carry other
+  names for the ant (ours: torso, *_shin; the original's: torso_geom, *_ankle_geom) and the same for the
+  humanoid."""
   import envs
-  m = envs.make(game_name).mj_model
-  names = set()
-  for p in range(m.npair):
-    for g in (m.pair_geom1[p], m.pair_geom2[p]):
-      name = m.geom(g).name
-      if name.startswith("agent"):
-        names.add(name.split("/", 1)[1])
-  return names
+  from envs import scene
+  spec = envs.make(game_name).scene_spec
+  return set(scene.contact_geom_names(spec.agent_file)) | set(spec.cross_geoms)
 
 
 ANT_NAMES = {"torso": "torso_geom", "front_left_shin": "left_ankle_geom", "front_right_shin": "right_ankle_geom",
@@ -76,13 +76,25 @@ HUMAN_GROUPS = {
 """Humanoid geoms outside our contact set, by group (`cross=` knob)."""
 
 
+ANT_GROUPS = {
+    "legs": {"left_leg_geom", "right_leg_geom", "back_leg_geom", "rightback_leg_geom"},
+    "hips": {"aux_1_geom", "aux_2_geom", "aux_3_geom", "aux_4_geom"},
+}
+"""Ant geoms of the original scene outside our contact set (ours: the thighs and hips), by group (`cross=`)."""
+
+
 def geom_group(spec: str, contact: set[str]) -> set[str] | None:
-  """The geom names of 'all' (None), or of a comma list of 'contact' and `HUMAN_GROUPS` names."""
+  """The geom names of 'all' (None), or of a comma list of 'contact' and `HUMAN_GROUPS` / `ANT_GROUPS` names."""
   if spec == "all":
     return None
   out = set()
   for part in spec.split(","):
-    out |= contact if part == "contact" else HUMAN_GROUPS[part]
+    if part == "contact":
+      out |= contact
+    elif part in HUMAN_GROUPS or part in ANT_GROUPS:
+      out |= HUMAN_GROUPS.get(part) or ANT_GROUPS[part]
+    else:
+      raise ValueError(f"cross=: unknown geom group {part!r} (contact, {', '.join([*HUMAN_GROUPS, *ANT_GROUPS])})")
   return out
 
 
@@ -145,6 +157,26 @@ def all_contacts_ours(game_name: str):
   return spec.compile()
 
 
+OUR_ANT_GROUPS = {
+    "thighs": ("front_left_thigh", "front_right_thigh", "back_left_thigh", "back_right_thigh"),
+    "hips": ("front_left_hip", "front_right_hip", "back_left_hip", "back_right_hip"),
+}
+"""Our ant geoms outside the contact class, by group (`extra=` knob)."""
+
+
+def our_group(spec: str, game_name: str) -> tuple[str, ...]:
+  """Our geom names of a comma list of 'contact' (our contact class) and `OUR_ANT_GROUPS` names."""
+  out: list[str] = []
+  for part in spec.split(","):
+    if part == "contact":
+      out += sorted(contact_geoms(game_name))
+    elif part in OUR_ANT_GROUPS:
+      out += OUR_ANT_GROUPS[part]
+    else:
+      raise ValueError(f"extra=: unknown geom group {part!r} (contact, {', '.join(OUR_ANT_GROUPS)})")
+  return tuple(out)
+
+
 def variant_model(game_name: str, variant: str, source_dir=None):
   """(MjModel, frame skip) of `variant` ('ref' or 'ours', then '+knob's)."""
   import mujoco
@@ -155,7 +187,17 @@ def variant_model(game_name: str, variant: str, source_dir=None):
   if base == "ref":
     model = reference.original_model(game_name, source_dir)
   elif base == "ours":
-    model = all_contacts_ours(game_name) if "allcontacts" in knobs else copy.deepcopy(envs.make(game_name).mj_model)
+    if "allcontacts" in knobs:
+      model = all_contacts_ours(game_name)
+    elif "noextra" in knobs or any(k.startswith("extra=") for k in knobs):
+      from envs import scene
+      extra = next((k[len("extra="):] for k in knobs if k.startswith("extra=")), None)
+      spec = envs.make(game_name).scene_spec
+      rects = () if extra is None else tuple(tuple(our_group(x, game_name) for x in r.split(":"))
+                                             for r in extra.split(";"))
+      model = mujoco.MjModel.from_xml_string(scene.build_xml(dataclasses.replace(spec, cross_extra=rects)))
+    else:
+      model = copy.deepcopy(envs.make(game_name).mj_model)
   else:
     raise ValueError(f"unknown base {base!r} (ref or ours)")
   contacts = {"ground": "all", "cross": "all", "self_": True, "goals": True}
@@ -168,10 +210,15 @@ def variant_model(game_name: str, variant: str, source_dir=None):
       model.opt.integrator = mujoco.mjtIntegrator.mjINT_RK4
     elif knob == "implicitfast":
       model.opt.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
+    elif knob == "noeulerdamp":
+      model.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_EULERDAMP)
     elif knob in ("dt/2", "dt/4"):
       scale = int(knob[-1])
       model.opt.timestep = model.opt.timestep / scale
       frame_skip *= scale
+    elif knob.startswith("dt="):
+      timestep, skip = knob[len("dt="):].split(":")
+      model.opt.timestep, frame_skip = float(timestep), int(skip)
     elif knob == "newton":
       model.opt.solver, model.opt.iterations, model.opt.ls_iterations = mujoco.mjtSolver.mjSOL_NEWTON, 4, 8
     elif knob == "newton100":
@@ -191,7 +238,7 @@ def variant_model(game_name: str, variant: str, source_dir=None):
         contacts["ground"] = "contact"
       else:
         contacts["cross"] = "contact"
-    elif knob == "allcontacts" and base == "ours":
+    elif (knob in ("allcontacts", "noextra") or knob.startswith("extra=")) and base == "ours":
       pass
     else:
       raise ValueError(f"unknown knob {knob!r} for base {base!r}")

@@ -278,3 +278,37 @@ def test_you_shall_not_pass_blocker_meets_the_walker_with_arms_waist_and_head():
       touching |= {n1.split("/")[1], n2.split("/")[1]}
   for geom in ("head", "uwaist", "lwaist", "right_uarm1", "right_larm", "left_uarm1", "left_larm", "torso1"):
     assert geom in touching, (geom, sorted(touching))
+
+
+
+def test_scene_cross_extra_pairs_make_thighs_meet():
+  """`SceneSpec.cross_extra` (what `experiments/parity_knobs.py`'s `extra=` knob measured) adds pairs across the
+  agents beyond the contact class: with the ants' thighs against the other's thighs, two ants in the same pose at
+  the same place touch thigh to thigh (16 pairs beside the 10 ground and 25 torso-and-shin pairs); the shipped
+  scene has none of them. Measured, 4096 games of the zoo's ant against the other (reference rules on each
+  model): the seat-0 ant wins 42.8 % on the original's contacts, 46.8 % on ours, 45.5 % with thigh-thigh added,
+  43.4 % with the thighs meeting torso, shins and thighs (results/parity/knobs-*original_2.json)."""
+  import dataclasses
+  from envs import scene
+  game = envs.make("run-to-goal-ants")
+  assert game.mj_model.npair == 10 + 25
+  thighs = ("front_left_thigh", "front_right_thigh", "back_left_thigh", "back_right_thigh")
+  spec = dataclasses.replace(game.scene_spec, cross_extra=((thighs, thighs),))
+  m = mujoco.MjModel.from_xml_string(scene.build_xml(spec))
+  assert m.npair == 10 + 25 + 16
+  a0 = [m.jnt_qposadr[j] for j in range(m.njnt) if m.joint(j).name.startswith("agent0/")]
+  a1 = [m.jnt_qposadr[j] for j in range(m.njnt) if m.joint(j).name.startswith("agent1/")]
+  qpos = np.array(m.qpos0)
+  qpos[a1[0]:a1[0] + 7] = qpos[a0[0]:a0[0] + 7]
+  data = mujoco.MjData(m)
+  data.qpos[:] = qpos
+  mujoco.mj_forward(m, data)
+  touching = set()
+  for c in data.contact[:data.ncon]:
+    n1, n2 = m.geom(c.geom1).name, m.geom(c.geom2).name
+    if c.dist < 0 and "ground" not in (n1, n2):
+      (g1, l1), (g2, l2) = n1.split("/"), n2.split("/")
+      assert g1 != g2
+      if l1.endswith("thigh") and l2.endswith("thigh"):
+        touching |= {l1, l2}
+  assert touching == set(thighs), touching

@@ -65,3 +65,26 @@ def test_our_side_plays_on_the_physics_asked_for_and_the_row_says_which(monkeypa
   assert seen == ["c", "mjx"]
   (row,) = parity.parity_rows("run-to-goal-ants", "still", ["random"], games=2, ours=False, log=lambda s: None)
   assert "ours_physics" not in row and "ours" not in row
+
+
+def test_knob_variants_build_the_models_they_name():
+  """The `ours` knobs of experiments/parity_knobs.py build the models the parity README's tables are of:
+  `extra=` rectangles of our geom groups (pairs across the agents), `noextra`, `dt=T:K`, and a bad group name
+  refused (ValueError, which the CLI turns into one line and exit 2)."""
+  import mujoco
+
+  from experiments import parity_knobs as knobs
+  ours, skip = knobs.variant_model("run-to-goal-ants", "ours")
+  assert (ours.npair, skip) == (35, 10)
+  assert knobs.variant_model("run-to-goal-ants", "ours+noextra")[0].npair == 35
+  m, _ = knobs.variant_model("run-to-goal-ants", "ours+extra=thighs:thighs")
+  assert m.npair == 35 + 16
+  names = {(m.geom(m.pair_geom1[p]).name, m.geom(m.pair_geom2[p]).name) for p in range(m.npair)}
+  assert ("agent0/front_left_thigh", "agent1/back_right_thigh") in names
+  assert ("agent0/front_left_thigh", "agent1/torso") not in names
+  m, _ = knobs.variant_model("run-to-goal-ants", "ours+extra=contact,thighs:contact,thighs")
+  assert m.npair == 10 + 9 * 9
+  m, skip = knobs.variant_model("run-to-goal-humans", "ours+rk4+dt=0.005:3")
+  assert (m.opt.timestep, skip, m.opt.integrator) == (0.005, 3, mujoco.mjtIntegrator.mjINT_RK4)
+  with pytest.raises(ValueError, match="unknown geom group 'knees'"):
+    knobs.variant_model("run-to-goal-ants", "ours+extra=knees:thighs")
