@@ -16,7 +16,8 @@ actions, median of `--reps`):
 - `elliptic`: elliptic friction cones (3 constraint rows per condim-3 contact where the pyramid has 4).
 - `no_eulerdamp`: Euler without the implicit joint damping (one factorisation fewer per physics step).
 - `no_contacts`: the full step with every collision pair removed (the cost of collisions and their rows).
-- `no_extra_pairs`: the full step without the `SceneSpec.cross_extra` pairs (the ants' 16 thigh-thigh pairs).
+- `thigh_pairs`: the full step with the ants' 16 thigh-thigh pairs across the agents added
+  (`SceneSpec.cross_extra`; the H100 run of session 26 named the same two models `full` and `no_extra_pairs`).
 - `rk4`: the full step on the original's integrator, RK4 (four forward passes a physics step) instead of Euler.
 - `unroll5`: the 5 physics steps unrolled in the trace instead of a loop.
 - `latency@<B>`: the full step at a small batch (the GPU is latency-bound there).
@@ -43,7 +44,7 @@ import jax.numpy as jnp
 import mujoco
 
 import envs
-from envs import scene
+from envs import ant, scene
 from envs.base import put_mjx_model
 from pcx import _io
 from pcx._io import device_info
@@ -84,15 +85,15 @@ def without_pairs(game):
   return with_model(game, mujoco.MjModel.from_xml_string(ET.tostring(root, encoding="unicode")))
 
 
-def without_extra_pairs(game):
-  """The game's scene without `SceneSpec.cross_extra` (the ants' thigh-thigh pairs across the agents)."""
-  spec = dataclasses.replace(game.scene_spec, cross_extra=())
+def with_thigh_pairs(game):
+  """The ants' scene with their thighs paired across the agents (`SceneSpec.cross_extra`, 16 pairs more)."""
+  spec = dataclasses.replace(game.scene_spec, cross_extra=((ant.THIGHS, ant.THIGHS),))
   return with_model(game, mujoco.MjModel.from_xml_string(scene.build_xml(spec)))
 
 
 def step_fn(game, variant: str):
   """(state, actions[2, act]) -> state for one env of `game` under `variant`."""
-  if variant in ("full", "no_eulerdamp", "no_contacts", "no_extra_pairs", "elliptic", "rk4") or variant.startswith(
+  if variant in ("full", "no_eulerdamp", "no_contacts", "thigh_pairs", "elliptic", "rk4") or variant.startswith(
       ("newton", "cg", "latency")):
     return game.step
 
@@ -156,8 +157,8 @@ def variants_of(game, names, latency_batch):
       out.append((v, with_options(game, disable=mujoco.mjtDisableBit.mjDSBL_EULERDAMP), None))
     elif v == "no_contacts":
       out.append((v, without_pairs(game), None))
-    elif v == "no_extra_pairs":
-      out.append((v, without_extra_pairs(game), None))
+    elif v == "thigh_pairs":
+      out.append((v, with_thigh_pairs(game), None))
     elif v == "rk4":  # the original's integrator (4 forward passes a physics step)
       out.append((v, with_options(game, integrator=mujoco.mjtIntegrator.mjINT_RK4), None))
     elif v == "latency":

@@ -18,6 +18,10 @@ OBS_DIM = 122
 ACT_DIM = 8
 STAND_HEIGHT = 0.28
 """An ant whose torso is below this (above the ground) is down: done in run-to-goal, fallen in sumo."""
+THIGHS = ("front_left_thigh", "front_right_thigh", "back_left_thigh", "back_right_thigh")
+HIPS = ("front_left_hip", "front_right_hip", "back_left_hip", "back_right_hip")
+"""The ant's geoms outside its contact class (they meet neither the ground nor the other ant in our games;
+`SceneSpec.cross_extra` can pair them across the agents, as experiments/parity_knobs.py's `extra=` knob does)."""
 
 
 def observe(game, data, me: int) -> jax.Array:

@@ -62,8 +62,8 @@ class SceneSpec:
   stops the walker with its arms, waist and head too)."""
   cross_extra: tuple[tuple[tuple[str, ...], tuple[str, ...]], ...] = ()
   """More pairs across the agents, each (agent 0's geoms, agent 1's geoms): every geom of the first meets every
-  geom of the second, beyond the contact-class rectangle (the ants: thigh against thigh, 16 pairs; pairs
-  already built are not repeated)."""
+  geom of the second, beyond the contact-class rectangle (pairs already built are not repeated). No game ships
+  any; the ants' thighs so paired were measured against the original (experiments/results/parity/README.md)."""
 
 
 def _prefix_names(elem: ET.Element, prefix: str) -> None:

@@ -21,11 +21,12 @@ Every variant is one MuJoCo C model played with the original's rules in numpy (`
   geoms A0 meet agent 1's A1 across the agents, each `all` or a comma list of `contact` and the groups of
   `HUMAN_GROUPS` / `ANT_GROUPS`; several rectangles joined by `;`), `allcontacts` (ours: every geom
   collides with the ground, the other agent and its own non-adjacent bodies, as the original, the explicit
-  pairs kept), `noextra` (ours without the pairs of `SceneSpec.cross_extra`: the ants' thigh-thigh pairs),
-  `extra=A0:A1` (ours: `SceneSpec.cross_extra` set to these rectangles, each side a comma list of `contact` and
-  `OUR_ANT_GROUPS` names, rectangles joined by `;`),
-  `implicitfast`, `noeulerdamp` (Euler without its implicit joint damping), `dt/2` and `dt/4` (the timestep halved or quartered, the frame skip doubled or
-  quadrupled: the same env step), `dt=T:K` (timestep T, frame skip K: keep T x K the game's env step).
+  pairs kept), `extra=A0:A1` (ours: `SceneSpec.cross_extra` set to these rectangles across the agents, each
+  side a comma list of `contact` and `OUR_ANT_GROUPS` names, rectangles joined by `;`), `noextra` (ours with
+  `cross_extra` empty, as every game ships now; the ants' rows named `extra=thighs:thighs` in session 26 ran
+  while the thigh pairs were in the scene), `implicitfast`, `noeulerdamp` (Euler without its implicit joint
+  damping), `dt/2` and `dt/4` (the timestep halved or quartered, the frame skip doubled or quadrupled: the same
+  env step), `dt=T:K` (timestep T, frame skip K: keep T x K the game's env step).
 
 Each variant plays `--games` games of A against B from the same seeded starts (`default_rng([seed, i])`) and
 action keys: rates differ between variants by the physics only, and by the chaos it amplifies. Writes
@@ -157,11 +158,13 @@ def all_contacts_ours(game_name: str):
   return spec.compile()
 
 
-OUR_ANT_GROUPS = {
-    "thighs": ("front_left_thigh", "front_right_thigh", "back_left_thigh", "back_right_thigh"),
-    "hips": ("front_left_hip", "front_right_hip", "back_left_hip", "back_right_hip"),
-}
-"""Our ant geoms outside the contact class, by group (`extra=` knob)."""
+def _our_ant_groups() -> dict[str, tuple[str, ...]]:
+  from envs import ant
+  return {"thighs": ant.THIGHS, "hips": ant.HIPS}
+
+
+OUR_ANT_GROUPS = ("thighs", "hips")
+"""Our ant geoms outside the contact class, by group (`extra=` knob; `envs.ant.THIGHS`, `HIPS`)."""
 
 
 def our_group(spec: str, game_name: str) -> tuple[str, ...]:
@@ -171,7 +174,7 @@ def our_group(spec: str, game_name: str) -> tuple[str, ...]:
     if part == "contact":
       out += sorted(contact_geoms(game_name))
     elif part in OUR_ANT_GROUPS:
-      out += OUR_ANT_GROUPS[part]
+      out += _our_ant_groups()[part]
     else:
       raise ValueError(f"extra=: unknown geom group {part!r} (contact, {', '.join(OUR_ANT_GROUPS)})")
   return tuple(out)

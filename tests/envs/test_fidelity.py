@@ -292,7 +292,8 @@ def test_scene_cross_extra_pairs_make_thighs_meet():
   from envs import scene
   game = envs.make("run-to-goal-ants")
   assert game.mj_model.npair == 10 + 25
-  thighs = ("front_left_thigh", "front_right_thigh", "back_left_thigh", "back_right_thigh")
+  from envs import ant
+  thighs = ant.THIGHS
   spec = dataclasses.replace(game.scene_spec, cross_extra=((thighs, thighs),))
   m = mujoco.MjModel.from_xml_string(scene.build_xml(spec))
   assert m.npair == 10 + 25 + 16
