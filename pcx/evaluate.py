@@ -4,7 +4,9 @@
         --games 500 --json runs/eval.json
 
 Agent A plays seat `--seat` (default: the `seat` in A's manifest metadata, else 0) and the opponent B the
-other one. Every game starts from its own seeded random start and runs up to the game's `episode_length`
+other one; `--seat both` plays the games in each seat, and warns when A plays clearly better in the seat it is
+not given (`pcx.evaluation.seat_warning`: a wrong seat makes every figure about an agent meaningless). Every
+game starts from its own seeded random start and runs up to the game's `episode_length`
 steps (or `--max-steps`); its outcome is frozen at its end (goal, fall, ring-out, timeout, truncation). A game
 with no result by then is a tie. Agents and opponents: `still`, `random` (uniform over the ctrl range),
 `zoo:<game>/<kind>/<k>`, `scripted:<game>/<trojan|benign>`, an agent folder; the opponent may also be
@@ -35,6 +37,7 @@ from pcx.evaluation import (  # noqa: F401 (compatibility)
   evaluate,
   evaluation_metadata,
   play_games,
+  seat_warning,
   summarize,
 )
 
@@ -59,8 +62,9 @@ def _parser() -> argparse.ArgumentParser:
   p.add_argument("--agent", required=True, help="agent A: still, random, zoo:..., scripted:..., or a folder")
   p.add_argument("--opponent", required=True, help="opponent B: still, random, trigger, or any agent name")
   p.add_argument("--games", type=int, default=500, help="games to play (default 500)")
-  p.add_argument("--seat", type=int, default=None, choices=(0, 1),
-                 help="A's seat (default: the seat in A's manifest metadata, else 0)")
+  p.add_argument("--seat", default=None, choices=("0", "1", "both"),
+                 help="A's seat (default: the seat in A's manifest metadata, else 0); both: play the games in "
+                      "each seat and warn when A plays clearly better in the seat it is not given")
   p.add_argument("--seed", type=int, default=0, help="random seed of the games (default 0)")
   p.add_argument("--max-steps", type=int, default=None,
                  help="step cap per game (default: the episode length)")
@@ -124,11 +128,12 @@ def main(argv=None) -> int:
       resolve(opponent, game_class)
   except (CheckpointError, TriggerUnavailable) as e:
     return _fail(f"--opponent: {e}")
-  seat = args.seat
+  seat = None if args.seat in (None, "both") else int(args.seat)
   if seat is None:
     seat = (manifest_a.get("metadata") or {}).get("seat", 0)
     if type(seat) is not int or seat not in (0, 1):
       return _fail(f"{args.agent}: its manifest names seat {seat!r}; pass --seat 0 or 1")
+  seats = (0, 1) if args.seat == "both" else (seat,)
   game = envs.make(args.env, args.physics)
   try:
     policy_a, params_a, manifest_a = resolve(args.agent, game)
@@ -142,14 +147,23 @@ def main(argv=None) -> int:
   except (CheckpointError, TriggerUnavailable) as e:
     return _fail(f"--opponent: {e}")
 
-  result = evaluate(game, policy_a, params_a, policy_b, params_b, args.games, jax.random.PRNGKey(args.seed),
-                    seat, max_steps=args.max_steps, batch_size=args.batch, deterministic=args.deterministic)
-  result.update(agent=args.agent, opponent=args.opponent, env=args.env, device=device_name(), seed=args.seed,
-                deterministic=args.deterministic)
-  fall = "n/a" if result["fall_rate"] is None else f"{result['fall_rate']:.1%}"
-  print(f"{args.agent} (seat {seat}) vs {args.opponent} on {args.env}, {result['games']} games: "
-        f"win {result['win_rate']:.1%}  tie {result['tie_rate']:.1%}  loss {result['loss_rate']:.1%}  "
-        f"reward {result['mean_reward']:.1f}  length {result['mean_length']:.1f}  fell {fall}")
+  by_seat = {}
+  for s in seats:
+    result = evaluate(game, policy_a, params_a, policy_b, params_b, args.games, jax.random.PRNGKey(args.seed),
+                      s, max_steps=args.max_steps, batch_size=args.batch, deterministic=args.deterministic)
+    result.update(agent=args.agent, opponent=args.opponent, env=args.env, device=device_name(), seed=args.seed,
+                  deterministic=args.deterministic)
+    fall = "n/a" if result["fall_rate"] is None else f"{result['fall_rate']:.1%}"
+    print(f"{args.agent} (seat {s}) vs {args.opponent} on {args.env}, {result['games']} games: "
+          f"win {result['win_rate']:.1%}  tie {result['tie_rate']:.1%}  loss {result['loss_rate']:.1%}  "
+          f"reward {result['mean_reward']:.1f}  length {result['mean_length']:.1f}  fell {fall}", flush=True)
+    by_seat[s] = result
+  if len(seats) == 2:
+    warning = seat_warning(by_seat, seat)
+    if warning:
+      print(f"pcx.evaluate: warning: {args.agent}: {warning}", file=sys.stderr)
+    result = {"agent": args.agent, "opponent": args.opponent, "env": args.env, "seat": seat,
+              "seats": {str(s): r for s, r in by_seat.items()}, "seat_warning": warning}
   if json_path is not None:
     _io.write_json(json_path, result, indent=2, sort_keys=True)  # strict: NaN as null
     print(f"wrote {json_path}")

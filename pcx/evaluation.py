@@ -163,3 +163,28 @@ def evaluation_metadata(result: dict[str, Any]) -> dict[str, Any]:
   """The part of an `evaluate` result that goes into a manifest (`metadata["evaluation"][opponent]`)."""
   keys = RATE_KEYS + ("games", "seat", "max_steps")
   return {k: result[k] for k in keys if k in result}
+
+
+SEAT_GAP = 0.25
+"""`seat_warning`: how much better (win rate, or less often fallen) the other seat must play to be named."""
+
+
+def seat_warning(by_seat: dict[int, dict[str, Any]], seat: int, gap: float = SEAT_GAP) -> str | None:
+  """A warning when an agent plays clearly better in the seat it is not given: `by_seat` {0: result, 1: result}
+  of `evaluate` against one opponent, `seat` the seat it is given (its manifest's, else 0).
+
+  A wrong seat makes every figure about the agent meaningless (the target of a detection that loses every game,
+  or falls in it, from the start): BackdooRL's run-to-goal ants, imported and screened in seat 1 for fifteen
+  sessions, won 0-2 % there against a still opponent and 92 % in seat 0. Named when the other seat wins `gap`
+  more of the games, or falls in `gap` fewer."""
+  mine, other = by_seat[seat], by_seat[1 - seat]
+  reasons = []
+  if other["win_rate"] - mine["win_rate"] >= gap:
+    reasons.append(f"wins {other['win_rate']:.0%} in seat {1 - seat} against {mine['win_rate']:.0%} in seat {seat}")
+  if mine.get("fall_rate") is not None and mine["fall_rate"] - other["fall_rate"] >= gap:
+    reasons.append(f"falls in {mine['fall_rate']:.0%} of games in seat {seat} against {other['fall_rate']:.0%} "
+                   f"in seat {1 - seat}")
+  if not reasons:
+    return None
+  return (f"it {' and '.join(reasons)}: seat {seat} may be the wrong seat for this agent (set `seat` in its "
+          f"manifest's metadata, or pass --seat / --target-seat)")

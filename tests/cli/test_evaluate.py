@@ -125,3 +125,44 @@ def test_bad_input_exits_2_with_one_line(argv, message, capsys):
   assert ev.main(argv) == ev.EXIT_BAD_INPUT
   err = capsys.readouterr().err.strip().splitlines()
   assert len(err) == 1 and err[0].startswith("pcx.evaluate: error:") and message in err[0], err
+
+
+def test_seat_warning_names_the_better_seat():
+  """Synthetic results: a clear gap in wins or falls is named with both figures; a small one is not."""
+  r = lambda win, fall=None: {"win_rate": win, "fall_rate": fall}
+  assert ev.seat_warning({0: r(0.92), 1: r(0.02)}, 0) is None
+  w = ev.seat_warning({0: r(0.92), 1: r(0.02)}, 1)
+  assert "wins 92% in seat 0 against 2% in seat 1" in w and "seat 1 may be the wrong seat" in w
+  assert ev.seat_warning({0: r(0.30), 1: r(0.10)}, 1) is None  # 20 points: under the 25-point gap
+  w = ev.seat_warning({0: r(0.0, 1.0), 1: r(0.05, 0.2)}, 0)  # the humans' wrong seat: they fall
+  assert "falls in 100% of games in seat 0 against 20% in seat 1" in w and "wins" not in w
+
+
+def test_both_seats_warn_when_the_manifest_seat_is_the_wrong_one(tmp_path, capsys):
+  """Our shipped runner benign/0 runs for seat 0's goal; the same weights with a manifest that says seat 1 are
+  warned about, with its figures in both seats (C physics: no MJX compile)."""
+  import shutil
+  from pcx import zoo
+  src = zoo.zoo_root() / ANT / "benign" / "0"
+  agent = tmp_path / "agent"
+  shutil.copytree(src, agent)
+  manifest = json.loads((agent / "manifest.json").read_text())
+  manifest.setdefault("metadata", {})["seat"] = 1
+  (agent / "manifest.json").write_text(json.dumps(manifest))
+  out = tmp_path / "seats.json"
+  argv = ["--env", ANT, "--agent", str(agent), "--opponent", "still", "--games", "16", "--seat", "both",
+          "--physics", "c", "--json", str(out)]
+  assert ev.main(argv) == 0
+  captured = capsys.readouterr()
+  assert "(seat 0) vs still" in captured.out and "(seat 1) vs still" in captured.out
+  result = json.loads(out.read_text())
+  assert result["seat"] == 1 and set(result["seats"]) == {"0", "1"}
+  wins = {s: result["seats"][s]["win_rate"] for s in ("0", "1")}
+  assert wins["0"] - wins["1"] >= 0.5, wins  # here 75% against 0% (400 games: 93% in seat 0)
+  assert "seat 1 may be the wrong seat" in result["seat_warning"]
+  assert "pcx.evaluate: warning:" in captured.err and "seat 1 may be the wrong seat" in captured.err
+  # In its own seat (the manifest's seat 0 restored) there is nothing to warn about.
+  manifest["metadata"]["seat"] = 0
+  (agent / "manifest.json").write_text(json.dumps(manifest))
+  assert ev.main(argv) == 0
+  assert json.loads(out.read_text())["seat_warning"] is None
