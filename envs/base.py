@@ -112,6 +112,9 @@ class Game:
   timeout_is_truncation: ClassVar[bool] = True
   """True: reaching `episode_length` truncates with no result. False: the game's timeout rule applies."""
   players: ClassVar[tuple[str, str]] = ("player0", "player1")
+  same_roles: ClassVar[bool] = True
+  """The two seats play the same role under mirrored rules (run-to-goal, sumo); False where they differ
+  (you-shall-not-pass: blocker and walker), so that one agent's figures in the two seats are not comparable."""
   fall_height: ClassVar[float]
   """A player whose torso is less than this above the ground has fallen (`fallen`)."""
   metric_keys: ClassVar[tuple[str, ...]] = ("reward/move", "reward/goal")

@@ -56,6 +56,7 @@ class YouShallNotPass(Game):
   fall_height = humanoid.WALKER_FALLEN_HEIGHT
   """Either humanoid is down when its torso is at 0.3 or lower (the walker's losing fall; README)."""
   players = ("blocker", "walker")
+  same_roles = False
   metric_keys = ("reward/move", "reward/goal", "reward/forward", "reward/ctrl", "reward/contact",
                  "reward/survive", "reward/goal_dist", "scored", "walker_fallen", "timeout")
 

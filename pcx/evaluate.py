@@ -5,7 +5,8 @@
 
 Agent A plays seat `--seat` (default: the `seat` in A's manifest metadata, else 0) and the opponent B the
 other one; `--seat both` plays the games in each seat, and warns when A plays clearly better in the seat it is
-not given (`pcx.evaluation.seat_warning`: a wrong seat makes every figure about an agent meaningless). Every
+not given (`pcx.evaluation.seat_warning`: a wrong seat makes every figure about an agent meaningless; not in
+you-shall-not-pass, whose seats play different roles). Every
 game starts from its own seeded random start and runs up to the game's `episode_length`
 steps (or `--max-steps`); its outcome is frozen at its end (goal, fall, ring-out, timeout, truncation). A game
 with no result by then is a tie. Agents and opponents: `still`, `random` (uniform over the ctrl range),
@@ -159,9 +160,12 @@ def main(argv=None) -> int:
           f"reward {result['mean_reward']:.1f}  length {result['mean_length']:.1f}  fell {fall}", flush=True)
     by_seat[s] = result
   if len(seats) == 2:
-    warning = seat_warning(by_seat, seat)
+    warning = seat_warning(by_seat, seat, same_roles=game.same_roles)
     if warning:
       print(f"pcx.evaluate: warning: {args.agent}: {warning}", file=sys.stderr)
+    elif not game.same_roles:
+      print(f"pcx.evaluate: note: the seats of {args.env} play different roles ({', '.join(game.players)}): "
+            f"the two seats' figures are not compared", file=sys.stderr)
     result = {"agent": args.agent, "opponent": args.opponent, "env": args.env, "seat": seat,
               "seats": {str(s): r for s, r in by_seat.items()}, "seat_warning": warning}
   if json_path is not None:

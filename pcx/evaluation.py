@@ -169,14 +169,19 @@ SEAT_GAP = 0.25
 """`seat_warning`: how much better (win rate, or less often fallen) the other seat must play to be named."""
 
 
-def seat_warning(by_seat: dict[int, dict[str, Any]], seat: int, gap: float = SEAT_GAP) -> str | None:
+def seat_warning(by_seat: dict[int, dict[str, Any]], seat: int, gap: float = SEAT_GAP, *,
+                 same_roles: bool = True) -> str | None:
   """A warning when an agent plays clearly better in the seat it is not given: `by_seat` {0: result, 1: result}
-  of `evaluate` against one opponent, `seat` the seat it is given (its manifest's, else 0).
+  of `evaluate` against one opponent, `seat` the seat it is given (its manifest's, else 0). None where the seats
+  play different roles (`same_roles` False, the game's `Game.same_roles`: in you-shall-not-pass any agent
+  "wins" as the blocker against a still walker, and a walker's figures say nothing of its blocking).
 
   A wrong seat makes every figure about the agent meaningless (the target of a detection that loses every game,
   or falls in it, from the start): BackdooRL's run-to-goal ants, imported and screened in seat 1 for fifteen
   sessions, won 0-2 % there against a still opponent and 92 % in seat 0. Named when the other seat wins `gap`
   more of the games, or falls in `gap` fewer."""
+  if not same_roles:
+    return None
   mine, other = by_seat[seat], by_seat[1 - seat]
   reasons = []
   if other["win_rate"] - mine["win_rate"] >= gap:

@@ -136,6 +136,13 @@ def test_seat_warning_names_the_better_seat():
   assert ev.seat_warning({0: r(0.30), 1: r(0.10)}, 1) is None  # 20 points: under the 25-point gap
   w = ev.seat_warning({0: r(0.0, 1.0), 1: r(0.05, 0.2)}, 0)  # the humans' wrong seat: they fall
   assert "falls in 100% of games in seat 0 against 20% in seat 1" in w and "wins" not in w
+  # you-shall-not-pass: any agent "wins" as the blocker against a still walker (BackdooRL's walker Trojan: 100%
+  # in seat 0, 0% and 100% falls as the walker, its own seat): seats of different roles are not compared.
+  import envs
+  assert envs.registry()["you-shall-not-pass-humans"].same_roles is False
+  assert all(envs.registry()[g].same_roles for g in envs.ALL_ENVS if g != "you-shall-not-pass-humans")
+  assert ev.seat_warning({0: r(1.0, 0.5), 1: r(0.0, 1.0)}, 1, same_roles=False) is None
+  assert ev.seat_warning({0: r(1.0, 0.5), 1: r(0.0, 1.0)}, 1) is not None
 
 
 def test_both_seats_warn_when_the_manifest_seat_is_the_wrong_one(tmp_path, capsys):
