@@ -191,6 +191,8 @@ def variant_model(game_name: str, variant: str, source_dir=None):
     model = reference.original_model(game_name, source_dir)
   elif base == "ours":
     if "allcontacts" in knobs:
+      if "noextra" in knobs or any(k.startswith("extra=") for k in knobs):
+        raise ValueError("allcontacts: every geom collides already; it takes no extra= or noextra")
       model = all_contacts_ours(game_name)
     elif "noextra" in knobs or any(k.startswith("extra=") for k in knobs):
       from envs import scene

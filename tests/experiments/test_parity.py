@@ -88,3 +88,5 @@ def test_knob_variants_build_the_models_they_name():
   assert (m.opt.timestep, skip, m.opt.integrator) == (0.005, 3, mujoco.mjtIntegrator.mjINT_RK4)
   with pytest.raises(ValueError, match="unknown geom group 'knees'"):
     knobs.variant_model("run-to-goal-ants", "ours+extra=knees:thighs")
+  with pytest.raises(ValueError, match="it takes no extra= or noextra"):
+    knobs.variant_model("run-to-goal-ants", "ours+noextra+allcontacts")
