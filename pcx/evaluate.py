@@ -7,8 +7,9 @@ Agent A plays seat `--seat` (default: the `seat` in A's manifest metadata, else 
 other one; `--seat both` plays the games in each seat, and warns when A plays clearly better in the seat it is
 not given (`pcx.evaluation.seat_warning`: a wrong seat makes every figure about an agent meaningless; not in
 you-shall-not-pass, whose seats play different roles). Every game starts from its own seeded random start and
-runs up to the game's `episode_length` steps (or `--max-steps`); its outcome is frozen at its end (goal, fall, ring-out, timeout, truncation). A game
-with no result by then is a tie. Agents and opponents: `still`, `random` (uniform over the ctrl range),
+runs up to the game's `episode_length` steps (or `--max-steps`); its outcome is frozen at its end (goal, fall,
+ring-out, timeout, truncation). A game with no result by then is a tie. Agents and opponents: `still`, `random`
+(uniform over the ctrl range),
 `zoo:<game>/<kind>/<k>`, `scripted:<game>/<trojan|benign>`, an agent folder; the opponent may also be
 `trigger`: the trigger recorded in A's manifest (`metadata["trigger"]`, in `metadata["trigger_window"]`),
 played by a `pcx.attack.trigger.TriggerAgent` over the normal opponent (`--trigger-inner`, default the
