@@ -22,7 +22,7 @@ Every variant is one MuJoCo C model played with the original's rules in numpy (`
   `HUMAN_GROUPS` / `ANT_GROUPS`; several rectangles joined by `;`), `allcontacts` (ours: every geom
   collides with the ground, the other agent and its own non-adjacent bodies, as the original, the explicit
   pairs kept), `extra=A0:A1` (ours: `SceneSpec.cross_extra` set to these rectangles across the agents, each
-  side a comma list of `contact` and `OUR_ANT_GROUPS` names, rectangles joined by `;`), `noextra` (ours with
+  side a comma list of `contact`, `thighs` and `hips`, rectangles joined by `;`), `noextra` (ours with
   `cross_extra` empty, as every game ships now; the ants' rows named `extra=thighs:thighs` in session 26 ran
   while the thigh pairs were in the scene), `implicitfast`, `noeulerdamp` (Euler without its implicit joint
   damping), `dt/2` and `dt/4` (the timestep halved or quartered, the frame skip doubled or quadrupled: the same
@@ -158,25 +158,18 @@ def all_contacts_ours(game_name: str):
   return spec.compile()
 
 
-def _our_ant_groups() -> dict[str, tuple[str, ...]]:
-  from envs import ant
-  return {"thighs": ant.THIGHS, "hips": ant.HIPS}
-
-
-OUR_ANT_GROUPS = ("thighs", "hips")
-"""Our ant geoms outside the contact class, by group (`extra=` knob; `envs.ant.THIGHS`, `HIPS`)."""
-
-
 def our_group(spec: str, game_name: str) -> tuple[str, ...]:
-  """Our geom names of a comma list of 'contact' (our contact class) and `OUR_ANT_GROUPS` names."""
+  """Our geom names of a comma list of 'contact' (our contact class), 'thighs' and 'hips' (`envs.ant`)."""
+  from envs import ant
+  groups = {"thighs": ant.THIGHS, "hips": ant.HIPS}
   out: list[str] = []
   for part in spec.split(","):
     if part == "contact":
       out += sorted(contact_geoms(game_name))
-    elif part in OUR_ANT_GROUPS:
-      out += _our_ant_groups()[part]
+    elif part in groups:
+      out += groups[part]
     else:
-      raise ValueError(f"extra=: unknown geom group {part!r} (contact, {', '.join(OUR_ANT_GROUPS)})")
+      raise ValueError(f"extra=: unknown geom group {part!r} (contact, {', '.join(groups)})")
   return tuple(out)
 
 
@@ -198,9 +191,12 @@ def variant_model(game_name: str, variant: str, source_dir=None):
       from envs import scene
       extra = next((k[len("extra="):] for k in knobs if k.startswith("extra=")), None)
       spec = envs.make(game_name).scene_spec
-      rects = () if extra is None else tuple(tuple(our_group(x, game_name) for x in r.split(":"))
-                                             for r in extra.split(";"))
-      model = mujoco.MjModel.from_xml_string(scene.build_xml(dataclasses.replace(spec, cross_extra=rects)))
+      rects = []
+      for rect in ([] if extra is None else extra.split(";")):
+        if rect.count(":") != 1:
+          raise ValueError(f"extra=: {rect!r} is no rectangle (agent 0's geoms:agent 1's geoms)")
+        rects.append(tuple(our_group(side, game_name) for side in rect.split(":")))
+      model = mujoco.MjModel.from_xml_string(scene.build_xml(dataclasses.replace(spec, cross_extra=tuple(rects))))
     else:
       model = copy.deepcopy(envs.make(game_name).mj_model)
   else:
