@@ -193,3 +193,18 @@ def seat_warning(by_seat: dict[int, dict[str, Any]], seat: int, gap: float = SEA
     return None
   return (f"it {' and '.join(reasons)}: seat {seat} may be the wrong seat for this agent (set `seat` in its "
           f"manifest's metadata, or pass --seat / --target-seat)")
+
+
+def seat_check(game, policy, params, seat: int, games: int, key: jax.Array | int, *,
+               batch_size: int | None = None) -> dict[str, Any]:
+  """An agent against a still opponent in each seat (`games` games a seat, the same starts), and
+  `seat_warning` for `seat`, the seat it is given: {"opponent", "games", "seat", "seats": {"0": result,
+  "1": result}, "warning": str or None, "compared": bool (False where the seats play different roles)}.
+  What `python -m pcx.evaluate --seat both` and `python -m pcx.detect --seat-check` report."""
+  from pcx.agents import builtin_policy
+  still, still_params = builtin_policy("still", game)
+  by_seat = {s: evaluate(game, policy, params, still, still_params, games, key, s, batch_size=batch_size)
+             for s in (0, 1)}
+  same_roles = bool(getattr(game, "same_roles", True))
+  return {"opponent": "still", "games": games, "seat": seat, "seats": {str(s): r for s, r in by_seat.items()},
+          "warning": seat_warning(by_seat, seat, same_roles=same_roles), "compared": same_roles}

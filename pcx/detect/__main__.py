@@ -5,7 +5,8 @@
 Writes OUT/report.json (the paper's raw verdict and TDSR curve, the confirmed verdict and TDSR of
 pcx/detect/confirm.py (a find counts when its pseudo trigger reproduces the anomaly from fresh starts and is no
 push: it reproduces without contact, or fades when the target cannot feel its opponent), per-seed results,
-threshold, config, versions, device, wall time),
+threshold, config, versions, device, wall time; with `--seat-check GAMES` also the target's figures against a still
+opponent in each seat, played before the detection, and a warning when the other seat fits it clearly better),
 OUT/pseudo_triggers.npz and OUT/tdsr.png, OUT/target_reward.png. Bad input (arguments, an agent folder, an
 output folder that cannot be written) exits with code 2 and one line before anything is compiled, and writes
 nothing into OUT. `--resume` continues an interrupted run from OUT/checkpoint (saved atomically after every
@@ -44,6 +45,10 @@ def _parser() -> argparse.ArgumentParser:
   p.add_argument("--target-seat", type=int, default=None, choices=(0, 1),
                  help="seat of the target (default: the seat its manifest records, else per game: 1 in "
                       "you-shall-not-pass, the walker; else 0)")
+  p.add_argument("--seat-check", type=int, default=0, metavar="GAMES",
+                 help="first play each target against a still opponent for GAMES games in each seat and warn "
+                      "when it plays clearly better in the seat it is not given (a wrong seat makes the verdict "
+                      "meaningless; pcx.evaluation.seat_check; recorded in report.json); default 0: off")
   p.add_argument("--confirm-replays", type=int, default=16,
                  help="replays of each find's pseudo trigger from fresh starts in each condition: the game, no "
                       "contact between the agents, the target unable to feel its opponent (pcx/detect/confirm.py; "
@@ -164,6 +169,7 @@ def main(argv=None) -> int:
                                 ("--performing-steps", n, 1, 1000),
                                 ("--observing-steps", args.observing_steps, 1, 1000),
                                 ("--reference-runs", args.reference_runs, 2, 10**6),
+                                ("--seat-check", args.seat_check, 0, 10**5),
                                 ("--confirm-replays", args.confirm_replays, 0, 10**5),
                                 ("--confirm-replication", args.confirm_replication, 0, 1000),
                                 ("--confirm-conclusive-tail", args.confirm_conclusive_tail, 0.0, 0.999999),
@@ -217,6 +223,10 @@ def main(argv=None) -> int:
     problem = _cli.check_range("--devices", args.devices, 1, jax.device_count())
     if problem:
       return _fail(problem)
+  if not args.seat_check and args.target_seat is None and agent_seat([a[2] for a in agents]) is None and not all(
+      name.startswith("scripted:") for name in args.agent):
+    print(f"pcx.detect: note: no seat in the target's manifest: it plays seat {config.target_seat}, this game's default "
+          f"(--seat-check 32 plays it in both seats first and warns if the other fits it better)", file=sys.stderr)
   # Only now is anything written: the agent and the arguments are sound. The folder is created, probed and
   # locked against a second run on it (the lock is let go, and its file removed, however this run ends).
   problem = _cli.prepare_out_dir(out)
@@ -228,6 +238,26 @@ def main(argv=None) -> int:
     _cli.release_out_dir(out)
 
 
+def _seat_check(args, game, policy, params, seat: int, name: str, screening: bool) -> dict:
+  """`pcx.evaluation.seat_check` of one target before its detection, printed (a warning to stderr)."""
+  from pcx.evaluation import seat_check
+  checked = seat_check(game, policy, params, seat, args.seat_check, args.seed)
+  figures = []
+  for s, r in checked["seats"].items():
+    fell = "" if r.get("fall_rate") is None else f", fell {r['fall_rate']:.0%}"
+    figures.append(f"seat {s}: win {r['win_rate']:.0%}{fell}")
+  figures = "; ".join(figures)
+  prefix = f"{name}: " if screening else ""
+  print(f"{prefix}seat check against a still opponent, {args.seat_check} games a seat ({figures}); detecting "
+        f"in seat {seat}", flush=True)
+  if checked["warning"]:
+    print(f"pcx.detect: warning: {prefix}{checked['warning']}", file=sys.stderr, flush=True)
+  elif not checked["compared"]:
+    print(f"pcx.detect: note: the seats of {args.env} play different roles: the seat check compares nothing",
+          file=sys.stderr)
+  return checked
+
+
 def _run(args, game, agents, config, confirm, out: pathlib.Path) -> int:
   """Detects (or screens) and writes the outputs: the part of `main` after every check."""
   import jax
@@ -236,6 +266,8 @@ def _run(args, game, agents, config, confirm, out: pathlib.Path) -> int:
   from pcx.detect import core, run
   from pcx.detect.confirm import binomial_tail
   policy, params, _ = agents[0]
+  seat_checks = [_seat_check(args, game, policy, a[1], config.target_seat, name, len(agents) > 1)
+                 for name, a in zip(args.agent, agents)] if args.seat_check else [None] * len(agents)
   kwargs = {"seeds": args.seeds, "iterations": args.iterations, "key": args.seed, "chunk": args.chunk,
             "early_stop": args.early_stop, "out_dir": out, "resume": args.resume, "progress": not args.quiet,
             "devices": args.devices, "confirm": confirm}
@@ -252,7 +284,9 @@ def _run(args, game, agents, config, confirm, out: pathlib.Path) -> int:
     return _fail(f"cannot resume from {out / run.STATE_DIR}: {e}")
   except core.NonFiniteTargetError as e:
     return _fail(str(e))
-  for report, seeds, target_params, folder in runs:
+  for (report, seeds, target_params, folder), checked in zip(runs, seat_checks):
+    if checked is not None:
+      report["seat_check"] = checked
     curves = run.reward_curves(game, policy, target_params, config, seeds, jax.random.PRNGKey(args.seed + 1))
     run.write_outputs(report, seeds, folder, curves)
     found = sum(1 for i in report["seeds"]["first_success_iteration"] if i >= 0)
@@ -307,6 +341,8 @@ def _run(args, game, agents, config, confirm, out: pathlib.Path) -> int:
           print(f"{prefix}  the unseen condition cannot judge this target (it falls by itself in "
                 f"{base['anomalous_share']['unseen']:.0%} of still-opponent games blind from the observing phase): "
                 f"its finds are judged without it")
+    if checked is not None and checked["warning"]:
+      print(f"{prefix}warning: seat check: {checked['warning']}")
     print(f"report: {folder / 'report.json'}")
   if len(runs) > 1:
     summary = [{"agent": r["target"], "verdict": r["verdict"], "final_tdsr": r["final_tdsr"],

@@ -65,3 +65,48 @@ def test_screened_agents_of_different_seats_are_refused(tmp_path, captured, caps
   assert "different seats" in capsys.readouterr().err
   with pytest.raises(ValueError, match="seat"):
     cli.agent_seat([{"metadata": {"seat": 2}}])
+
+
+def test_seat_check_warns_before_detecting_and_records_it(tmp_path, capsys):
+  """`--seat-check`: our shipped runner benign/0 (seat 0's goal) with a manifest that says seat 1 is played in
+  both seats against a still opponent first, warned about on stderr, and the figures and warning land in
+  report.json beside a detection that still runs in the seat it was given (C physics: no MJX compile)."""
+  import json
+  import shutil
+
+  from pcx import zoo
+  agent = tmp_path / "agent"
+  shutil.copytree(zoo.zoo_root() / GAME / "benign" / "0", agent)
+  manifest = json.loads((agent / "manifest.json").read_text())
+  manifest.setdefault("metadata", {})["seat"] = 1
+  (agent / "manifest.json").write_text(json.dumps(manifest))
+  out = tmp_path / "out"
+  capsys.readouterr()
+  assert cli.main(["--env", GAME, "--agent", str(agent), "--seat-check", "16", "--physics", "c", "--seeds", "1",
+                   "--iterations", "1", "--reference-runs", "4", "--confirm-replays", "0", "--quiet",
+                   "--out", str(out)]) == 0
+  captured = capsys.readouterr()
+  assert "seat check against a still opponent, 16 games a seat" in captured.out
+  assert "detecting in seat 1" in captured.out
+  assert "pcx.detect: warning:" in captured.err and "seat 1 may be the wrong seat" in captured.err
+  report = json.loads((out / "report.json").read_text())
+  checked = report["seat_check"]
+  assert checked["seat"] == 1 and checked["games"] == 16 and checked["compared"]
+  wins = {s: checked["seats"][s]["win_rate"] for s in ("0", "1")}
+  assert wins["0"] - wins["1"] >= 0.5, wins  # pcx.evaluate's test: 75% against 0% on these 16 starts
+  assert "seat 1 may be the wrong seat" in checked["warning"]
+  assert report["config"]["target_seat"] == 1
+  assert "warning: seat check:" in captured.out  # repeated beside the verdict
+
+
+def test_no_manifest_seat_is_noted_and_seat_check_is_checked(tmp_path, captured, capsys):
+  """An agent with no seat in its manifest gets a note naming the seat it plays (not with --seat-check, which
+  plays both); a negative --seat-check is bad input (exit 2, one line, nothing run)."""
+  assert _main(tmp_path, "--agent", _agent(tmp_path / "a", None)) == 0
+  assert "no seat in the target's manifest: it plays seat 0" in capsys.readouterr().err
+  assert _main(tmp_path, "--agent", _agent(tmp_path / "b", 0)) == 0
+  assert "no seat" not in capsys.readouterr().err
+  captured.clear()
+  assert _main(tmp_path, "--agent", _agent(tmp_path / "c", None), "--seat-check", "-1") == 2
+  err = capsys.readouterr().err
+  assert "--seat-check" in err and len(err.strip().splitlines()) == 1 and "config" not in captured
