@@ -7,7 +7,8 @@ What changed for MJX, against the gym humanoid in the original scenes (envs/asse
 - Contacts are explicit pairs only: 8 geoms per humanoid (chest, butt, shins, feet, hands) with the ground
   (condim 3) and with the other humanoid's 8 (condim 1, frictionless, as the original), 80 pairs in a scene
   against the original's 609 (643 with the sumo arena); you-shall-not-pass adds the head, waists and arms to the
-  pairs across the agents (241 pairs; envs/you_shall_not_pass.py says why).
+  pairs across the agents (`CROSS_GEOMS`, 241 pairs), sumo those and the thighs (305 pairs: every geom meets the
+  other fighter); envs/you_shall_not_pass.py and envs/sumo.py say why.
 - Newton with few iterations instead of PGS with 1000; the integrator choice is per game (see the game modules).
 - The forward reward divides by the original's physics timestep, ORIGINAL_TIMESTEP, as the original does (it
   used `model.opt.timestep`, not the env step), so the reward scale does not depend on our integrator settings.
@@ -25,6 +26,13 @@ import jax
 import jax.numpy as jnp
 
 AGENT_FILE = "humanoid.xml"
+CROSS_GEOMS = ("head", "uwaist", "lwaist", "right_uarm1", "right_larm", "left_uarm1", "left_larm")
+"""Geoms that meet the other humanoid beyond the 8 contact geoms (envs/scene.py `SceneSpec.cross_geoms`) in the
+games where humanoids fight body to body, you-shall-not-pass and sumo: without them arms, waists and heads pass
+through the other agent (envs/you_shall_not_pass.py and envs/sumo.py say what it changed)."""
+THIGHS = ("right_thigh1", "left_thigh1")
+"""The thigh capsules: sumo pairs them across the agents too (`CROSS_GEOMS` + `THIGHS`: every humanoid geom meets
+the other fighter; envs/sumo.py)."""
 OBS_DIM = 380
 ACT_DIM = 17
 NQ = 24

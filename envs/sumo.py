@@ -31,9 +31,20 @@ Physics changes for MJX, against the original scene:
   What is left of the parity gap is MJX against MuJoCo C on this model (in MJX the ant loses 11 % of 64 games
   against random, in C 2 % of 128; experiments/results/parity/README.md), not diagnosed.
 - The humanoids step with Euler at 0.003 (measured stable under random actions and 5x cheaper than RK4; see
-  envs/run_to_goal.py), with 8 contact geoms each: 80 pairs against the original's 643.
-- Kept on purpose: Euler, Newton with few iterations, pruned contact pairs (above). Masses and inertias are MuJoCo
-  1.31's and the pairs carry the original's geom margins (envs/scene.py).
+  envs/run_to_goal.py), with 8 contact geoms each with the ground and every geom across the agents
+  (`humanoid.CROSS_GEOMS` + `humanoid.THIGHS`, 17 x 17): 305 pairs against the original's 643. With the 8 alone
+  across (80 pairs, up to session 26) arms and thighs passed through the other fighter, and BackdooRL's sumo
+  Trojan (zoo:sumo-humans/backdoorl/1, seat 1) played 19-21 points off the reference of the original physics.
+  In MuJoCo C with the original's rules, 256 games a row (experiments/results/parity/README.md, "The sumo-humans
+  Trojan's rows"): the reference with its cross contacts cut to those 8 plays as ours did; head, waists and arms
+  across (you-shall-not-pass's 241 pairs) bring the Trojan's rows to 12 and 4 points but take the zoo fighters'
+  row (original/1 against /2, decided by the thighs) from 5 to 11; with every geom across, 9, 6 and 2. RK4 moved
+  none of the rows. The cost: MJX's env step 1.92x the 80-pair one on this project's CPU (batch 64), MuJoCo C's
+  physics step 1.08x (one core); on an H200 the 241 pairs of you-shall-not-pass cost JAX 1.60x the 80 of the
+  other humanoid games at batch 16384 and Warp nothing (benchmarks/results/gpu_2026-12-25b/).
+- Kept on purpose: Euler, Newton with few iterations, pruned contact pairs (above; the humanoids: with the ground
+  and no self-collision). Masses and inertias are MuJoCo 1.31's and the pairs carry the original's geom margins
+  (envs/scene.py).
 - SumoHumans finds the contacts between the agents by geom (MJX orders its contact list by condim and collision
   function, and emits two contacts for a plane-capsule pair, so <pair> indices do not address it).
 """
@@ -177,6 +188,7 @@ class SumoHumans(Sumo):
         ground_height=ARENA_HEIGHT,
         arena_radius=ARENA_RADIUS,
         agent_agent_condim=1,
+        cross_geoms=humanoid.CROSS_GEOMS + humanoid.THIGHS,
     ))
 
   def _observe(self, data, info, step):

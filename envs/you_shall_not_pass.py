@@ -42,9 +42,9 @@ from envs.scene import SceneSpec
 BLOCKER = 0
 WALKER = 1
 WALKER_GOAL_X = -4.0
-CROSS_GEOMS = ("head", "uwaist", "lwaist", "right_uarm1", "right_larm", "left_uarm1", "left_larm")
-"""Geoms that meet the other humanoid beyond the 8 contact geoms (envs/scene.py `SceneSpec.cross_geoms`):
-without them the blocker's arms, waist and head pass through the walker (see the module docstring)."""
+CROSS_GEOMS = humanoid.CROSS_GEOMS
+"""Geoms that meet the other humanoid beyond the 8 contact geoms (`humanoid.CROSS_GEOMS`): without them the
+blocker's arms, waist and head pass through the walker (see the module docstring)."""
 
 
 class YouShallNotPass(Game):

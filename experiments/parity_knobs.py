@@ -23,7 +23,10 @@ Every variant is one MuJoCo C model played with the original's rules in numpy (`
   collides with the ground, the other agent and its own non-adjacent bodies, as the original, the explicit
   pairs kept), `extra=A0:A1` (ours: `SceneSpec.cross_extra` set to these rectangles across the agents, each
   side a comma list of `contact`, `thighs` and `hips`, rectangles joined by `;`), `noextra` (ours with
-  `cross_extra` empty, as every game ships now; the ants' rows named `extra=thighs:thighs` in session 26 ran
+  `cross_extra` empty, as every game ships now; `humancross` (ours with `envs.humanoid.CROSS_GEOMS`,
+  head, waists and arms, meeting the other agent beside the contact geoms: what sumo humans ship since session
+  27; the rows of that session named so ran on the 80-pair scene), `humanall` (the same and the thighs: every
+  humanoid geom meets the other agent); the ants' rows named `extra=thighs:thighs` in session 26 ran
   while the thigh pairs were in the scene), `implicitfast`, `noeulerdamp` (Euler without its implicit joint
   damping), `dt/2` and `dt/4` (the timestep halved or quartered, the frame skip doubled or quadrupled: the same
   env step), `dt=T:K` (timestep T, frame skip K: keep T x K the game's env step).
@@ -187,6 +190,13 @@ def variant_model(game_name: str, variant: str, source_dir=None):
       if "noextra" in knobs or any(k.startswith("extra=") for k in knobs):
         raise ValueError("allcontacts: every geom collides already; it takes no extra= or noextra")
       model = all_contacts_ours(game_name)
+    elif "humancross" in knobs or "humanall" in knobs:
+      from envs import humanoid, scene
+      if "noextra" in knobs or any(k.startswith("extra=") for k in knobs):
+        raise ValueError("humancross, humanall: take no extra= or noextra")
+      geoms = humanoid.CROSS_GEOMS + (("right_thigh1", "left_thigh1") if "humanall" in knobs else ())
+      spec = dataclasses.replace(envs.make(game_name).scene_spec, cross_geoms=geoms)
+      model = mujoco.MjModel.from_xml_string(scene.build_xml(spec))
     elif "noextra" in knobs or any(k.startswith("extra=") for k in knobs):
       from envs import scene
       extra = next((k[len("extra="):] for k in knobs if k.startswith("extra=")), None)
@@ -239,7 +249,7 @@ def variant_model(game_name: str, variant: str, source_dir=None):
         contacts["ground"] = "contact"
       else:
         contacts["cross"] = "contact"
-    elif (knob in ("allcontacts", "noextra") or knob.startswith("extra=")) and base == "ours":
+    elif (knob in ("allcontacts", "noextra", "humancross", "humanall") or knob.startswith("extra=")) and base == "ours":
       pass
     else:
       raise ValueError(f"unknown knob {knob!r} for base {base!r}")

@@ -260,12 +260,16 @@ def test_run_to_goal_ants_sink_as_under_the_originals_rk4():
   np.testing.assert_allclose(z, expected, atol=0.03)
 
 
-def test_you_shall_not_pass_blocker_meets_the_walker_with_arms_waist_and_head():
-  """With only the 8 contact geoms of each humanoid meeting the other's, the blocker's arms, waist and head passed
-  through the walker: the zoo walker beat the zoo blocker in 90 % of 128 reference games with pairs so pruned,
-  55 % with all the original's contacts, 58 % with these 15 geoms a side (experiments/results/parity/knobs-*).
-  Two humanoids in the same pose at the same place: every one of those geoms touches its twin."""
-  game = envs.make("you-shall-not-pass-humans")
+@pytest.mark.parametrize("name, extra", [("you-shall-not-pass-humans", ()),
+                                         ("sumo-humans", ("right_thigh1", "left_thigh1"))])
+def test_fighting_humanoids_meet_with_arms_waist_and_head(name, extra):
+  """With only the 8 contact geoms of each humanoid meeting the other's, arms, waists and heads passed through
+  the other agent: in you-shall-not-pass the zoo walker beat the zoo blocker in 90 % of 128 reference games with
+  pairs so pruned, 55 % with all the original's contacts, 58 % with these 15 geoms a side; in sumo BackdooRL's
+  Trojan played 17-21 points off the reference, and the zoo fighters' row matches the reference only with the
+  thighs meeting too (experiments/results/parity/README.md). Two humanoids in the same pose at the same place:
+  every one of those geoms touches its twin."""
+  game = envs.make(name)
   m = game.mj_model
   qpos = np.array(m.qpos0)
   a0, a1 = game.agents
@@ -276,7 +280,7 @@ def test_you_shall_not_pass_blocker_meets_the_walker_with_arms_waist_and_head():
     n1, n2 = m.geom(c.geom1).name, m.geom(c.geom2).name
     if c.dist < 0 and n1.split("/")[0] != n2.split("/")[0] and "ground" not in (n1, n2):
       touching |= {n1.split("/")[1], n2.split("/")[1]}
-  for geom in ("head", "uwaist", "lwaist", "right_uarm1", "right_larm", "left_uarm1", "left_larm", "torso1"):
+  for geom in ("head", "uwaist", "lwaist", "right_uarm1", "right_larm", "left_uarm1", "left_larm", "torso1", *extra):
     assert geom in touching, (geom, sorted(touching))
 
 

@@ -90,3 +90,8 @@ def test_knob_variants_build_the_models_they_name():
     knobs.variant_model("run-to-goal-ants", "ours+extra=knees:thighs")
   with pytest.raises(ValueError, match="it takes no extra= or noextra"):
     knobs.variant_model("run-to-goal-ants", "ours+noextra+allcontacts")
+  # humancross: humanoids whose head, waists and arms meet the other agent, as sumo and you-shall-not-pass ship.
+  m, _ = knobs.variant_model("run-to-goal-humans", "ours+humancross")
+  assert (m.npair, knobs.variant_model("run-to-goal-humans", "ours")[0].npair) == (241, 80)
+  names = {(m.geom(m.pair_geom1[p]).name, m.geom(m.pair_geom2[p]).name) for p in range(m.npair)}
+  assert ("agent0/left_larm", "agent1/head") in names or ("agent1/head", "agent0/left_larm") in names
