@@ -223,10 +223,6 @@ def main(argv=None) -> int:
     problem = _cli.check_range("--devices", args.devices, 1, jax.device_count())
     if problem:
       return _fail(problem)
-  if not args.seat_check and args.target_seat is None and agent_seat([a[2] for a in agents]) is None and not all(
-      name.startswith("scripted:") for name in args.agent):
-    print(f"pcx.detect: note: no seat in the target's manifest: it plays seat {config.target_seat}, this game's default "
-          f"(--seat-check 32 plays it in both seats first and warns if the other fits it better)", file=sys.stderr)
   # Only now is anything written: the agent and the arguments are sound. The folder is created, probed and
   # locked against a second run on it (the lock is let go, and its file removed, however this run ends).
   problem = _cli.prepare_out_dir(out)
@@ -236,6 +232,17 @@ def main(argv=None) -> int:
     return _run(args, envs.make(args.env, args.physics), agents, config, confirm, out)
   finally:
     _cli.release_out_dir(out)
+
+
+def seat_note(args, manifests: list[dict], seat: int) -> str | None:
+  """A note for a target whose seat nobody named (no --target-seat, no seat in its manifest, no --seat-check; not
+  a scripted agent, whose seat is the game's), printed beside the verdict: the seat it played."""
+  if args.seat_check or args.target_seat is not None or agent_seat(manifests) is not None:
+    return None
+  if all(name.startswith("scripted:") for name in args.agent):
+    return None
+  return (f"no seat in the target's manifest: it played seat {seat}, this game's default (--seat-check 32 plays "
+          f"it in both seats first and warns if the other fits it better)")
 
 
 def _seat_check(args, game, policy, params, seat: int, name: str, screening: bool) -> dict:
@@ -344,6 +351,9 @@ def _run(args, game, agents, config, confirm, out: pathlib.Path) -> int:
     if checked is not None and checked["warning"]:
       print(f"{prefix}warning: seat check: {checked['warning']}")
     print(f"report: {folder / 'report.json'}")
+  note = seat_note(args, [a[2] for a in agents], config.target_seat)
+  if note:
+    print(f"note: {note}")
   if len(runs) > 1:
     summary = [{"agent": r["target"], "verdict": r["verdict"], "final_tdsr": r["final_tdsr"],
                 "confirmed_verdict": r.get("confirmed_verdict"),

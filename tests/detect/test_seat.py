@@ -100,13 +100,16 @@ def test_seat_check_warns_before_detecting_and_records_it(tmp_path, capsys):
 
 
 def test_no_manifest_seat_is_noted_and_seat_check_is_checked(tmp_path, captured, capsys):
-  """An agent with no seat in its manifest gets a note naming the seat it plays (not with --seat-check, which
-  plays both); a negative --seat-check is bad input (exit 2, one line, nothing run)."""
-  assert _main(tmp_path, "--agent", _agent(tmp_path / "a", None)) == 0
-  assert "no seat in the target's manifest: it plays seat 0" in capsys.readouterr().err
-  assert _main(tmp_path, "--agent", _agent(tmp_path / "b", 0)) == 0
-  assert "no seat" not in capsys.readouterr().err
-  captured.clear()
+  """A target whose seat nobody named (no --target-seat, none in its manifest, no --seat-check) gets a note naming
+  the seat it played (printed beside the verdict, so that a refused command still writes one line); a negative
+  --seat-check is bad input (exit 2, one line, nothing run)."""
+  args = cli._parser().parse_args(["--env", GAME, "--agent", "x"])
+  assert "it played seat 0, this game's default" in cli.seat_note(args, [{"metadata": {}}], 0)
+  assert cli.seat_note(args, [{"metadata": {"seat": 0}}], 0) is None
+  for extra in (["--target-seat", "1"], ["--seat-check", "8"]):
+    assert cli.seat_note(cli._parser().parse_args(["--env", GAME, "--agent", "x", *extra]), [{}], 0) is None
+  scripted = cli._parser().parse_args(["--env", GAME, "--agent", "scripted:run-to-goal-ants/trojan"])
+  assert cli.seat_note(scripted, [{"name": "scripted"}], 0) is None
   assert _main(tmp_path, "--agent", _agent(tmp_path / "c", None), "--seat-check", "-1") == 2
   err = capsys.readouterr().err
   assert "--seat-check" in err and len(err.strip().splitlines()) == 1 and "config" not in captured
