@@ -200,7 +200,8 @@ def seat_check(game, policy, params, seat: int, games: int, key: jax.Array | int
   """An agent against a still opponent in each seat (`games` games a seat, the same starts), and
   `seat_warning` for `seat`, the seat it is given: {"opponent", "games", "seat", "seats": {"0": result,
   "1": result}, "warning": str or None, "compared": bool (False where the seats play different roles)}.
-  What `python -m pcx.evaluate --seat both` and `python -m pcx.detect --seat-check` report."""
+  What `python -m pcx.detect --seat-check` reports (`python -m pcx.evaluate --seat both` does the same against
+  any opponent)."""
   from pcx.agents import builtin_policy
   still, still_params = builtin_policy("still", game)
   by_seat = {s: evaluate(game, policy, params, still, still_params, games, key, s, batch_size=batch_size)
