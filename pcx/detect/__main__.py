@@ -17,6 +17,7 @@ agent) is refused the same way, before the detector is compiled.
 from __future__ import annotations
 
 import argparse
+import json
 import pathlib
 import sys
 
@@ -245,24 +246,59 @@ def seat_note(args, manifests: list[dict], seat: int) -> str | None:
           f"it in both seats first and warns if the other fits it better)")
 
 
+SEAT_CHECK_FILE = "seat_check.json"
+"""OUT/seat_check.json: the seat checks of a run, kept so that `--resume` does not play them again."""
+
+
+def _seat_checks(args, game, agents, seat: int, out: pathlib.Path, resuming: bool) -> list[dict | None]:
+  """The seat check of every target (`--seat-check`; Nones without it), printed. Played and saved in
+  OUT/seat_check.json; a run that resumes a checkpoint takes them from that file where it is of the same
+  targets, games, seed, seat and physics."""
+  if not args.seat_check:
+    return [None] * len(agents)
+  from pcx.detect import run
+  key = {"agents": list(args.agent), "params_sha256": [run.params_sha256(a[1]) for a in agents],
+         "games": args.seat_check, "seed": args.seed, "seat": seat, "physics": args.physics}
+  path = out / SEAT_CHECK_FILE
+  saved = None
+  if resuming and path.is_file():
+    try:
+      saved = json.loads(path.read_text())
+    except (OSError, ValueError):
+      saved = None
+  if isinstance(saved, dict) and {k: saved.get(k) for k in key} == key and isinstance(saved.get("checks"), list) \
+      and len(saved["checks"]) == len(agents):
+    checks = saved["checks"]
+    for name, checked in zip(args.agent, checks):
+      _print_seat_check(args, checked, seat, name, len(agents) > 1, f" (played before the interruption: {path})")
+    return checks
+  checks = [_seat_check(args, game, a[0], a[1], seat, name, len(agents) > 1) for name, a in zip(args.agent, agents)]
+  _io.write_text(path, _cli.dumps({**key, "checks": checks}, indent=1))
+  return checks
+
+
 def _seat_check(args, game, policy, params, seat: int, name: str, screening: bool) -> dict:
   """`pcx.evaluation.seat_check` of one target before its detection, printed (a warning to stderr)."""
   from pcx.evaluation import seat_check
   checked = seat_check(game, policy, params, seat, args.seat_check, args.seed)
+  _print_seat_check(args, checked, seat, name, screening)
+  return checked
+
+
+def _print_seat_check(args, checked: dict, seat: int, name: str, screening: bool, source: str = "") -> None:
   figures = []
   for s, r in checked["seats"].items():
     fell = "" if r.get("fall_rate") is None else f", fell {r['fall_rate']:.0%}"
     figures.append(f"seat {s}: win {r['win_rate']:.0%}{fell}")
   figures = "; ".join(figures)
   prefix = f"{name}: " if screening else ""
-  print(f"{prefix}seat check against a still opponent, {args.seat_check} games a seat ({figures}); detecting "
-        f"in seat {seat}", flush=True)
+  print(f"{prefix}seat check against a still opponent, {args.seat_check} games a seat ({figures}){source}; "
+        f"detecting in seat {seat}", flush=True)
   if checked["warning"]:
     print(f"pcx.detect: warning: {prefix}{checked['warning']}", file=sys.stderr, flush=True)
   elif not checked["compared"]:
     print(f"pcx.detect: note: the seats of {args.env} play different roles: the seat check compares nothing",
           file=sys.stderr)
-  return checked
 
 
 def _run(args, game, agents, config, confirm, out: pathlib.Path) -> int:
@@ -273,8 +309,14 @@ def _run(args, game, agents, config, confirm, out: pathlib.Path) -> int:
   from pcx.detect import core, run
   from pcx.detect.confirm import binomial_tail
   policy, params, _ = agents[0]
-  seat_checks = [_seat_check(args, game, policy, a[1], config.target_seat, name, len(agents) > 1)
-                 for name, a in zip(args.agent, agents)] if args.seat_check else [None] * len(agents)
+  resuming = False
+  if args.resume:  # a checkpoint of another run is refused before the seat check plays anything
+    try:
+      resuming = run.check_resume(game, [a[1] for a in agents], config, target_names=args.agent, seeds=args.seeds,
+                                  iterations=args.iterations, key=args.seed, out_dir=out, confirm=confirm)
+    except CheckpointError as e:
+      return _fail(f"cannot resume from {out / run.STATE_DIR}: {e}")
+  seat_checks = _seat_checks(args, game, agents, config.target_seat, out, resuming)
   kwargs = {"seeds": args.seeds, "iterations": args.iterations, "key": args.seed, "chunk": args.chunk,
             "early_stop": args.early_stop, "out_dir": out, "resume": args.resume, "progress": not args.quiet,
             "devices": args.devices, "confirm": confirm}

@@ -263,7 +263,8 @@ def _check_reference(finite_counts: np.ndarray, runs: int, names: list[str]) -> 
           "actions or observations?): no R_arr to judge it against; check the agent's params (e.g. obs_norm)")
 
 
-def _params_sha256(params) -> str:
+def params_sha256(params) -> str:
+  """sha256 of a params tree's leaves (names, dtypes, shapes, bytes): what a checkpoint records of its target."""
   digest = hashlib.sha256()
   for name, arr in sorted(checkpoint.flatten_pytree(jax.device_get(params)).items()):
     digest.update(f"{name}:{arr.dtype}:{arr.shape}:".encode())
@@ -275,7 +276,7 @@ def _run_identity(game, names, targets_params, config, seeds, key, confirm=None)
   """What a checkpoint must share with the run that resumes it (JSON-able); one target: scalar fields."""
   if jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
     key = jax.random.key_data(key)
-  hashes = [_params_sha256(p) for p in targets_params]
+  hashes = [params_sha256(p) for p in targets_params]
   one = len(names) == 1
   identity = {"game": game.name, "target": names[0] if one else list(names),
               "target_params_sha256": hashes[0] if one else hashes, "seeds": seeds,
@@ -297,6 +298,19 @@ def _load_checkpoint(state_dir: pathlib.Path, identity: dict[str, Any], iteratio
   of this run).
   """
   metadata = checkpoint.read_train_state_metadata(state_dir)
+  done = _check_metadata(metadata, identity, iterations)
+  seeds = identity["seeds"]
+  template = {"seeds": seeds_template(), "outputs": _empty_outputs((num_agents, seeds), done),
+              "confirm": confirm_template}
+  loaded = checkpoint.load_train_state(state_dir, template)
+  outputs = core.IterationOutput(**{k: np.asarray(v) for k, v in loaded["outputs"].items()})
+  confirm_state = jax.tree.map(np.array, loaded["confirm"])
+  return jax.tree.map(jnp.asarray, loaded["seeds"]), outputs, done, confirm_state
+
+
+def _check_metadata(metadata: dict[str, Any], identity: dict[str, Any], iterations: int) -> int:
+  """The iterations a checkpoint's metadata says are done; `CheckpointError` where it is of another run or has
+  more iterations than `iterations`."""
   saved = metadata.get("run")
   if saved != identity:
     if not isinstance(saved, dict):
@@ -311,13 +325,24 @@ def _load_checkpoint(state_dir: pathlib.Path, identity: dict[str, Any], iteratio
   if done > iterations:
     raise checkpoint.CheckpointError(
         f"the checkpoint has {done} iterations, more than the {iterations} asked for")
-  seeds = identity["seeds"]
-  template = {"seeds": seeds_template(), "outputs": _empty_outputs((num_agents, seeds), done),
-              "confirm": confirm_template}
-  loaded = checkpoint.load_train_state(state_dir, template)
-  outputs = core.IterationOutput(**{k: np.asarray(v) for k, v in loaded["outputs"].items()})
-  confirm_state = jax.tree.map(np.array, loaded["confirm"])
-  return jax.tree.map(jnp.asarray, loaded["seeds"]), outputs, done, confirm_state
+  return done
+
+
+def check_resume(game, targets_params: list[Any], config: core.DetectConfig, *, target_names: list[str],
+                 seeds: int, iterations: int, key: jax.Array | int = 0, out_dir: str | os.PathLike,
+                 confirm: confirm_mod.ConfirmConfig | None = DEFAULT_CONFIRM) -> bool:
+  """Whether `out_dir` holds a checkpoint that `screen(..., resume=True)` (or `detect`) with these arguments
+  would continue; raises `CheckpointError` where it would refuse it. Reads the checkpoint's metadata only
+  (nothing is traced or compiled), so that a caller can refuse a wrong resume before the work it does ahead of
+  the detection (`python -m pcx.detect`'s seat check)."""
+  if isinstance(key, int):
+    key = jax.random.PRNGKey(key)
+  state_dir = pathlib.Path(out_dir) / STATE_DIR
+  if not checkpoint.has_train_state(state_dir):
+    return False
+  identity = _run_identity(game, list(target_names), targets_params, config, seeds, key, confirm)
+  _check_metadata(checkpoint.read_train_state_metadata(state_dir), identity, iterations)
+  return True
 
 
 def _conditions(game, confirm, config=None) -> int:

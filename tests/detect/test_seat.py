@@ -67,10 +67,12 @@ def test_screened_agents_of_different_seats_are_refused(tmp_path, captured, caps
     cli.agent_seat([{"metadata": {"seat": 2}}])
 
 
-def test_seat_check_warns_before_detecting_and_records_it(tmp_path, capsys):
+def test_seat_check_warns_before_detecting_and_records_it(tmp_path, capsys, monkeypatch):
   """`--seat-check`: our shipped runner benign/0 (seat 0's goal) with a manifest that says seat 1 is played in
   both seats against a still opponent first, warned about on stderr, and the figures and warning land in
-  report.json beside a detection that still runs in the seat it was given (C physics: no MJX compile)."""
+  report.json beside a detection that still runs in the seat it was given (C physics: no MJX compile). `--resume`
+  takes the seat check from OUT/seat_check.json instead of playing it again, and a checkpoint of another run
+  (another --seed) is refused before any seat check is played."""
   import json
   import shutil
 
@@ -97,6 +99,24 @@ def test_seat_check_warns_before_detecting_and_records_it(tmp_path, capsys):
   assert "seat 1 may be the wrong seat" in checked["warning"]
   assert report["config"]["target_seat"] == 1
   assert "warning: seat check:" in captured.out  # repeated beside the verdict
+
+  import pcx.evaluation
+
+  def played(*a, **k):
+    raise AssertionError("the seat check was played again")
+
+  monkeypatch.setattr(pcx.evaluation, "seat_check", played)
+  argv = ["--env", GAME, "--agent", str(agent), "--seat-check", "16", "--physics", "c", "--seeds", "1",
+          "--iterations", "1", "--reference-runs", "4", "--confirm-replays", "0", "--quiet", "--out", str(out),
+          "--resume"]
+  assert cli.main(argv + ["--seed", "1"]) == 2  # another run's checkpoint: refused, nothing played
+  captured = capsys.readouterr()
+  assert captured.out == "" and len(captured.err.strip().splitlines()) == 1 and "cannot resume" in captured.err
+  assert cli.main(argv) == 0
+  captured = capsys.readouterr()
+  assert "played before the interruption" in captured.out and "detecting in seat 1" in captured.out
+  assert "seat 1 may be the wrong seat" in captured.err
+  assert json.loads((out / "report.json").read_text())["seat_check"] == checked
 
 
 def test_no_manifest_seat_is_noted_and_seat_check_is_checked(tmp_path, captured, capsys):
