@@ -267,7 +267,14 @@ class ReferenceGame:
     self.fighter = self.spec.rules == "sumo"
     if self.fighter:
       self.arena = int(m.geom("arena").id)
-      self.arena_height = float(m.geom_size[self.arena][1]) * 2
+      if _has_geom(m, "ground"):
+        # A pcx scene (envs/scene.py, run by `experiments/parity_knobs.py` with these rules): its arena cylinder
+        # is drawn only, 1 mm short of the top, and the ground plane raised to the arena top carries the agents.
+        # Read as the original reads its scene (twice the half-height), it would put the top at 0.498 and move
+        # the fall line of both fighters 2 mm down.
+        self.arena_height = float(m.geom_pos[m.geom("ground").id][2])
+      else:  # the original: SumoEnv's `geom_size[arena][1] * 2`
+        self.arena_height = float(m.geom_size[self.arena][1]) * 2
     else:
       self.arena_height = 0.0
     # The original scene's goal geoms; a pcx scene (envs/scene.py, run by `experiments/parity_knobs.py` with

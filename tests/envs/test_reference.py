@@ -134,3 +134,53 @@ def test_original_sumo_starts_and_rules():
   _, reward, done, info = ref.step(np.zeros((2, ref.act_dim)))
   assert done and info["winner"] == reference.NO_WINNER
   np.testing.assert_allclose(info["goal"], [0.0, -1000.0])
+
+
+@pytest.mark.parametrize("name", ["sumo-humans", "sumo-ants"])
+def test_the_original_rules_on_our_sumo_scene_read_its_arena_top(name):
+  """`experiments/parity_knobs.py` plays the original's rules on our models: on our scene the arena cylinder is
+  drawn only, 1 mm short of the top, and the raised ground plane carries the agents, so the fall line is read
+  from the ground (0.5 + margin), not from the cylinder as the original's scene is (session 28: 0.498, which
+  moved both fighters' fall line 2 mm down and called a fighter at 0.9997 standing)."""
+  from envs import sumo
+  game = envs.make(name)
+  ref = reference.ReferenceGame(name, model=game.mj_model, frame_skip=game.frame_skip)
+  assert ref.arena_height == sumo.ARENA_HEIGHT
+
+
+@pytest.mark.parametrize("name,games", [("sumo-humans", 3), ("you-shall-not-pass-humans", 2)])
+def test_our_game_plays_the_original_rules_on_our_model(name, games):
+  """Our game (C physics) and envs.reference's numpy rules on our MuJoCo model, from the same states with the same
+  actions: the same end, winner and goal rewards, and in sumo the same rewards every step. (A walker's dense
+  reward differs by design, in run-to-goal and you-shall-not-pass: ours reads the centre of mass at the new qpos,
+  the original the one `mj_step` left, one substep old.) Sumo-humans' game 0 ends on a fall with the other fighter's torso at 0.9997, under the fall line
+  of 1.0: the reference read the arena top as 0.498 before session 28 and called it standing."""
+  import jax
+
+  game = envs.make(name, "c")
+  m = game.mj_model
+  ref = reference.ReferenceGame(name, model=m, frame_skip=game.frame_skip)
+  reset, step = jax.jit(game.reset), jax.jit(game.step)
+  rng = np.random.default_rng(0)
+  lo, hi = m.actuator_ctrlrange[:, 0], m.actuator_ctrlrange[:, 1]
+  for g in range(games):
+    state = reset(jax.random.PRNGKey(g))
+    ref.reset(np.random.default_rng(g))
+    ref.data.qpos[:] = np.asarray(state.data.qpos, np.float64)
+    ref.data.qvel[:] = np.asarray(state.data.qvel, np.float64)
+    if ref.fighter:
+      ref.radius = float(state.info["radius"])
+    mujoco.mj_forward(m, ref.data)
+    mujoco.mj_rnePostConstraint(m, ref.data)
+    for t in range(300):
+      actions = (0.6 * rng.uniform(lo, hi)).reshape(2, -1).astype(np.float32)
+      state = step(state, jnp.asarray(actions))
+      _, reward, done, info = ref.step(actions.astype(np.float64))
+      if ref.fighter:  # no forward term (see the docstring): every reward is the reference's
+        np.testing.assert_allclose(np.asarray(state.reward), reward, rtol=1e-3, atol=0.05, err_msg=f"game {g} step {t}")
+      assert bool(state.terminated) == done, (g, t)
+      if done:
+        assert int(state.winner) == info["winner"], (g, t)
+        np.testing.assert_allclose(np.asarray(state.metrics["reward/goal"]), info["goal"], err_msg=f"game {g}")
+        break
+    assert done, f"game {g} did not end in 300 steps"
