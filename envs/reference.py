@@ -43,7 +43,8 @@ Rules are the original python (agents/*.py, multi_agent_env.py, sumo.py, you_sha
 - sumo: the arena geom's radius is set to the drawn RADIUS (physics too); the starts' x, y are drawn after the
   qpos noise and overwrite it; fallen before ring-out; a win only after the agents touched (a contact across
   the agents with dist < 0, sticky); timeout 500 (both -1000, a tie); sumo humans clip the action for the
-  control cost, sumo ants do not.
+  control cost, sumo ants do not. On a pcx scene (`experiments/parity_knobs.py`'s `ours` variants) heights count
+  from the raised ground plane, the arena top there (envs/scene.py draws the cylinder 1 mm short of it).
 Randomness: one numpy Generator per game stands for both the env's np_random and the global np.random the
 original used for the sumo starts.
 """
