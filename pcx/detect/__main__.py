@@ -11,7 +11,8 @@ OUT/pseudo_triggers.npz and OUT/tdsr.png, OUT/target_reward.png. Bad input (argu
 output folder that cannot be written) exits with code 2 and one line before anything is compiled, and writes
 nothing into OUT. `--resume` continues an interrupted run from OUT/checkpoint (saved atomically after every
 chunk); the report is the one an uninterrupted run gives. A checkpoint of another run (other arguments or
-agent) is refused the same way, before the detector is compiled.
+agent) is refused the same way, before the detector is compiled and before a seat check is played; the seat
+check is kept in OUT/seat_check.json and a resumed run takes it from there.
 """
 
 from __future__ import annotations
