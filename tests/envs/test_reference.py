@@ -153,12 +153,15 @@ def test_our_game_plays_the_original_rules_on_our_model(name, games):
   """Our game (C physics) and envs.reference's numpy rules on our MuJoCo model, from the same states with the same
   actions: the same end, winner and goal rewards, and in sumo the same rewards every step. (A walker's dense
   reward differs by design, in run-to-goal and you-shall-not-pass: ours reads the centre of mass at the new qpos,
-  the original the one `mj_step` left, one substep old.) Sumo-humans' game 0 ends on a fall with the other fighter's torso at 0.9997, under the fall line
-  of 1.0: the reference read the arena top as 0.498 before session 28 and called it standing."""
+  the original the one `mj_step` left, one substep old.) Sumo-humans' game 0 ends on a fall with the other
+  fighter's torso at 0.9997, under the fall line of 1.0: the reference read the arena top as 0.498 before session
+  28 and called it standing."""
+  import copy
+
   import jax
 
   game = envs.make(name, "c")
-  m = game.mj_model
+  m = copy.deepcopy(game.mj_model)  # the reference sets the sumo arena's radius on its model at reset
   ref = reference.ReferenceGame(name, model=m, frame_skip=game.frame_skip)
   reset, step = jax.jit(game.reset), jax.jit(game.step)
   rng = np.random.default_rng(0)
