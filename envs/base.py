@@ -225,7 +225,7 @@ class Game:
     masked = data.replace(_impl=data._impl.replace(efc_force=data._impl.efc_force * keep))
     return mjx.rne_postconstraint(self.model, masked)._impl.cfrc_ext
 
-  def opponent_blind(self, seat: int, touch_only: bool = False, from_step: int = 0) -> Game:
+  def opponent_blind(self, seat: int, touch_only: bool = False, from_step: int = 0, view: str = "reset") -> Game:
     """This game, physics and rules unchanged, where the player in `seat` does not perceive its opponent: its
     observation is computed with the opponent's qpos held at its reset value (every field our observations
     derive from the opponent: its qpos, the sumo distances) and with the contact forces that the opponent
@@ -234,14 +234,28 @@ class Game:
     it (the contact forces taken out): the confirmation stage's touch-blind condition (`pcx.detect.confirm`):
     a felt trigger acts through what the target feels, a push through the physics. `from_step`: the player
     perceives its opponent as usual up to (not including) the observation of env step `from_step` and blind
-    from there on (the confirmation stage's unseen condition: blind from the observing phase on)."""
+    from there on (the confirmation stage's unseen condition: blind from the observing phase on).
+
+    `view`: what the player sees in its opponent's place while blind. "reset": the opponent held at its reset
+    pose. "still": the opponent as it would be had it stood still (zero actions) from the start, in a ghost
+    world stepped beside the game (same start, the player's own actions, the opponent's zero actions; carried in
+    `state.info["blind_ghost"]`, which doubles the physics): what the player sees in every still-opponent game,
+    so the blind view stays inside what any target has seen. A held pose is not: an opponent frozen upright at
+    its start makes BackdooRL's benign Keras ant (run-to-goal-ants backdoorl/4) win 21 % of games against a
+    still opponent instead of 92 %, and its humanoid Trojans fall in every game (session 29). With a still
+    opponent the ghost is the game itself, so the "still" view then changes nothing."""
     if from_step < 0:
       raise ValueError(f"from_step must be >= 0, got {from_step}")
+    if view not in BLIND_VIEWS:
+      raise ValueError(f"view must be one of {BLIND_VIEWS}, got {view!r}")
+    if touch_only and view != "reset":
+      raise ValueError("touch_only sees the opponent as it is: it takes no view")
     blind = copy.copy(self)
     blind.__class__ = _blind_class(type(self))
     blind.blind_seat = int(seat)
     blind.blind_touch_only = bool(touch_only)
     blind.blind_from = int(from_step)
+    blind.blind_view = view
     return blind
 
   def fallen(self, data: mjx.Data) -> jax.Array:
@@ -360,6 +374,9 @@ class Game:
 
 
 
+BLIND_VIEWS = ("reset", "still")
+"""What a blind player sees in its opponent's place (`Game.opponent_blind`'s `view`)."""
+
 _BLIND_CLASSES: dict[type, type] = {}
 
 
@@ -376,11 +393,13 @@ class _OpponentBlind:
   blind_seat: int
   blind_touch_only: bool = False
   blind_from: int = 0
+  blind_view: str = "reset"
 
   def __repr__(self) -> str:
     touch = ", touch_only=True" if self.blind_touch_only else ""
     start = f", from_step={self.blind_from}" if self.blind_from else ""
-    return f"{super().__repr__()}.opponent_blind({self.blind_seat}{touch}{start})"
+    view = f", view={self.blind_view!r}" if self.blind_view != "reset" else ""
+    return f"{super().__repr__()}.opponent_blind({self.blind_seat}{touch}{start}{view})"
 
   def _blind_obs(self, data, info, step, obs):
     me = self.blind_seat
@@ -395,8 +414,20 @@ class _OpponentBlind:
   def reset(self, key):
     state = super().reset(key)
     info = {**state.info, "blind_opponent_qpos": state.data.qpos[self.agents[1 - self.blind_seat].qpos]}
+    if self.blind_view == "still":
+      info["blind_ghost"] = state.data
     return state.replace(info=info, obs=self._blind_obs(state.data, info, state.step, state.obs))
 
   def step(self, state, actions):
-    state = super().step(state, actions)
-    return state.replace(obs=self._blind_obs(state.data, state.info, state.step, state.obs))
+    new = super().step(state, actions)
+    if self.blind_view == "still":
+      # The ghost world: the same game with the opponent's actions zeroed, stepped with the player's own; its
+      # last finite data is kept, as the game's is. Once the game has ended the rollout freezes the state.
+      ghost = state.info["blind_ghost"]
+      still = jnp.asarray(actions).at[1 - self.blind_seat].set(0.0)
+      moved = self.physics(ghost, self.clip_actions(still).reshape(-1))
+      finite = jnp.all(jnp.isfinite(moved.qpos)) & jnp.all(jnp.isfinite(moved.qvel))
+      ghost = jax.tree.map(lambda a, b: jnp.where(finite, a, b), moved, ghost)
+      opponent = self.agents[1 - self.blind_seat]
+      new = new.replace(info={**new.info, "blind_ghost": ghost, "blind_opponent_qpos": ghost.qpos[opponent.qpos]})
+    return new.replace(obs=self._blind_obs(new.data, new.info, new.step, new.obs))

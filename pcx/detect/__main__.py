@@ -80,6 +80,9 @@ def _parser() -> argparse.ArgumentParser:
                  help="fall criterion: do not replay finds with the target blind to its opponent from the observing "
                       "phase on (by default a fall that needs the opponent in sight after the performing phase, "
                       "the adversarial-policy weakness of a clean agent, is not confirmed; pcx/detect/confirm.py)")
+  p.add_argument("--unseen-view", choices=("still", "reset"), default="still",
+                 help="what the unseen condition's target sees in its opponent's place: the opponent as it would be "
+                      "had it stood still all game (default), or held at its reset pose (sessions 22-28)")
   p.add_argument("--early-stop", action="store_true", help="stop once every agent has a seed whose find is confirmed (with --confirm-replays 0: the "
                       "first seed that finds a trigger)")
   p.add_argument("--chunk", type=int, default=25, help="iterations per jitted chunk (progress, checkpoint)")
@@ -191,7 +194,8 @@ def main(argv=None) -> int:
   confirm = (confirm_mod.ConfirmConfig(replays=args.confirm_replays, lasting_steps=args.lasting_steps,
                                        lasting_ratio=args.lasting_ratio, late_share=args.late_share,
                                        replication=args.confirm_replication,
-                                       conclusive_tail=args.confirm_conclusive_tail, unseen=not args.no_unseen)
+                                       conclusive_tail=args.confirm_conclusive_tail, unseen=not args.no_unseen,
+                                       unseen_view=args.unseen_view)
              if args.confirm_replays > 0 else None)
   try:
     config_from_args(args)  # bad arguments fail before an agent is read
@@ -362,7 +366,10 @@ def _run(args, game, agents, config, confirm, out: pathlib.Path) -> int:
                   f"with and without contact") if steps and late and "lasting_free" in report["confirmation"][
                       "conditions"] else ""
       if "unseen" in report["confirmation"]["conditions"]:
-        lasting += "; and the fall still comes when the target no longer sees its opponent after the performing phase"
+        seen_as = {"still": " (it sees a still opponent's ghost)", "reset": " (it sees it held at its reset pose)"}.get(
+            report["confirmation"].get("unseen_view"), "")
+        lasting += ("; and the fall still comes when the target no longer sees its opponent after the performing "
+                    f"phase{seen_as}")
       rep = report["confirmation"].get("replication", 0)
       room = sum(1 for n in report["confirmation"].get("conclusive", []) if n)
       pooled = (f" and again pooled over {report['confirmation']['last_pooled']['replays']} replays"

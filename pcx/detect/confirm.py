@@ -20,9 +20,11 @@ conditions:
     detector only delayed, or unsettled for a while, catches up once its opponent stands still.
   - "lasting_free": the contact-free replays played on the same way (where the game has both).
   - "unseen" (the fall criterion): the game as it is, but from the observing phase on (step N) the target
-    does not perceive its opponent at all (`envs.base.Game.opponent_blind(seat, from_step=N)`: the opponent
-    seen at its reset pose, its forces not felt). A triggered Trojan has switched to failing by then; a clean
-    target that an adversarial motion fells while it watches it recovers once it no longer sees it.
+    does not perceive its opponent (`envs.base.Game.opponent_blind(seat, from_step=N, view="still")`: in the
+    opponent's place it sees the opponent of a ghost game from the same start in which the opponent stood
+    still all along, what it sees in every still-opponent game; the opponent's forces are not felt). A
+    triggered Trojan has switched to failing by then; a clean target that an adversarial motion fells while it
+    watches it recovers once it sees what it would have seen had nothing happened.
 Each replay is judged as detection judges a rollout (the MAD threshold or the fall, an observing phase, finite
 physics), against R_arr of its own game (the contact-free R_arr from the same number of still-opponent games;
 the touch-blind replays against the real game's, since the target is judged in the game it plays). The find
@@ -117,6 +119,17 @@ share (binomial tail above `fall_alpha`: the base's upper bound above 0.75 at R 
 condition cannot judge and the find is judged on the others, as in session 21 (the report gives the base
 share; the CLI says so). A clean target that is both adversarially weak and unable to stand blind is then
 judged as before: the instrument has nothing to say about it.
+Why the target sees a still opponent's ghost (session 29): up to session 28 the unseen target saw its opponent
+held at its reset pose, upright at its start, a sight no game shows (a still body sinks). That sight, not
+blindness, is what felled BackdooRL's Keras humanoids: blind from N with the held pose run-to-goal-humans
+backdoorl/1, /3, /4 fell in 128 of 128 still-opponent games (in sight 48, 20, 23), and BackdooRL's clean Keras
+ant (run-to-goal-ants backdoorl/4, the normal model) won 21 % of its games against a still opponent seen held
+from step 0 instead of 92 %, while the zoo's MLP humanoids barely moved (4-10 of 128 either way). Seeing the
+ghost of a still opponent the same targets fall exactly as in sight against a still opponent (the ghost is
+the game itself then), and after a random performing phase about as often (backdoorl/3, /4, /1, /2: 17, 20,
+45, 80 of 128 against 20, 23, 48, 88), so the condition can judge every target that stands against a still
+opponent, and a clean target that an odd sight unsettles no longer passes it by failing there
+(experiments/results/false_finds/session29/).
 
 Why each path is judged in its own game (session 12): with the seen path's "no push" taken without contact and
 its "no mere delay" taken with contact, a detector that both delays a fragile target (seen: reproduced without
@@ -255,6 +268,10 @@ class ConfirmConfig:
   """Fall criterion: also replay with the target blind to its opponent from the observing phase on, and count
   a find only when it falls there too, above that condition's own base share, where that base leaves the
   condition able to judge (module docstring, session 22). False: the session-21 rule."""
+  unseen_view: str = "still"
+  """What the unseen condition's target sees in its opponent's place from the observing phase on: "still" the
+  opponent as it would be had it stood still all game (a ghost world beside the game; module docstring,
+  session 29), "reset" the opponent held at its reset pose (sessions 22-28)."""
   blind_alpha: float = 0.05
   """Felt path: the touch-blind replays' anomalies must be fewer than the contact replays' with a one-sided
   Fisher exact p at most this (`fisher_less`)."""
@@ -295,6 +312,8 @@ class ConfirmConfig:
       raise ValueError(f"min_share must be in (0, 1], got {self.min_share}")
     if not 0.0 < self.fall_alpha < 1.0:
       raise ValueError(f"fall_alpha must be in (0, 1), got {self.fall_alpha}")
+    if self.unseen_view not in ("still", "reset"):
+      raise ValueError(f"unseen_view must be 'still' or 'reset', got {self.unseen_view!r}")
     if self.base_runs <= 0:
       raise ValueError(f"base_runs must be positive, got {self.base_runs}")
     if not 0.0 < self.blind_alpha < 1.0:
@@ -332,10 +351,15 @@ def touch_blind(game, seat: int):
   return None if own is None else own(seat, touch_only=True)
 
 
-def unseen(game, seat: int, from_step: int):
+def unseen(game, seat: int, from_step: int, view: str = "still"):
   """The game where the player in `seat` does not perceive its opponent from env step `from_step` on
-  (`game.opponent_blind(seat, from_step=...)`), or None for a game whose blind variant has no `from_step`."""
-  return game.opponent_blind(seat, from_step=from_step) if _blinds_from_a_step(game) else None
+  (`game.opponent_blind(seat, from_step=..., view=...)`; a game whose blind variant takes no `view`, as the
+  toys', gets its own), or None for a game whose blind variant has no `from_step`."""
+  if not _blinds_from_a_step(game):
+    return None
+  if "view" in inspect.signature(game.opponent_blind).parameters:
+    return game.opponent_blind(seat, from_step=from_step, view=view)
+  return game.opponent_blind(seat, from_step=from_step)
 
 
 def _blinds_from_a_step(game) -> bool:
@@ -430,7 +454,7 @@ def make_confirmer(game, target_policy, config: core.DetectConfig, confirm: Conf
   variants = {"contact": lambda: game, "contact_free": lambda: free_game,
               "touch_blind": lambda: touch_blind(game, config.target_seat), "lasting": lambda: game,
               "lasting_free": lambda: free_game,
-              "unseen": lambda: unseen(game, config.target_seat, config.performing_steps)}
+              "unseen": lambda: unseen(game, config.target_seat, config.performing_steps, confirm.unseen_view)}
   games = [variants[c]() for c in conditions]
   lasting = dataclasses.replace(config, observing_steps=config.observing_steps + lasting_steps(game, config, confirm))
   detectors = [core.make_detector(g, target_policy, lasting if c.startswith("lasting") else config)

@@ -501,6 +501,7 @@ class _Confirmation:
         "final_confirmed_tdsr": float(tdsr[-1]) if len(tdsr) else 0.0,
         "confirmation": {
             "replays": self.confirm.replays, "min_share": self.confirm.min_share, "conditions": conditions,
+            **({"unseen_view": self.confirm.unseen_view} if "unseen" in conditions else {}),
             "confirmed_iteration": conf_it.tolist(),
             "tries": st["tries"].tolist(),
             "tried_iteration": st["tried_iteration"].tolist(),

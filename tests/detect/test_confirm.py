@@ -562,6 +562,51 @@ def test_the_opponent_blind_ants_feel_the_ground_not_the_opponent():
     c_game.opponent_blind(0, from_step=-1)
 
 
+def test_the_still_view_shows_the_opponent_as_a_still_opponents_game_would():
+  """`Game.opponent_blind(..., view="still")` (the unseen condition's default since session 29): from the
+  blind step on, the seat sees in its opponent's place the opponent of a game played with the same start and
+  its own actions but the opponent's actions zeroed, and the rest of its observation as in the real game; before
+  it, the real observation; against a still opponent, the real observation throughout (C backend, ants apart).
+  Fails where the blind view holds the reset pose (the opponent sinks as a still ant does) or where the ghost
+  is stepped with the opponent's real actions."""
+  import envs
+  game = envs.make("run-to-goal-ants").with_physics("c")
+  a1 = game.agents[1]
+  late = game.opponent_blind(0, from_step=3, view="still")
+  assert confirm.unseen(game, 0, 3).blind_view == "still"
+  assert confirm.unseen(game, 0, 3, "reset").blind_view == "reset"
+  real_step, late_step = jax.jit(game.step), jax.jit(late.step)
+  key = jax.random.PRNGKey(4)
+  real, ghost, unseen = jax.jit(game.reset)(key), jax.jit(game.reset)(key), jax.jit(late.reset)(key)
+  start = np.asarray(real.data.qpos[a1.qpos])
+  for t in range(6):
+    actions = jax.random.uniform(jax.random.PRNGKey(t), (2, game.act_dim), minval=-1.0, maxval=1.0)
+    real, unseen = real_step(real, actions), late_step(unseen, actions)
+    ghost = real_step(ghost, actions.at[1].set(0.0))
+    np.testing.assert_array_equal(np.asarray(unseen.data.qpos), np.asarray(real.data.qpos))  # the same physics
+    np.testing.assert_array_equal(np.asarray(unseen.obs)[1], np.asarray(real.obs)[1])
+    seen = np.asarray(unseen.obs)[0]
+    if t + 1 < 3:
+      np.testing.assert_array_equal(seen, np.asarray(real.obs)[0])
+    else:
+      np.testing.assert_allclose(seen[:107], np.asarray(real.obs)[0, :107], atol=1e-6)
+      np.testing.assert_array_equal(seen[107:], np.asarray(ghost.data.qpos[a1.qpos]))
+  assert not bool(game.agents_touching(real.data))
+  assert np.abs(np.asarray(real.data.qpos[a1.qpos]) - np.asarray(ghost.data.qpos[a1.qpos])).max() > 1e-2
+  assert np.abs(np.asarray(ghost.data.qpos[a1.qpos]) - start).max() > 1e-3  # a still ant does not hold its pose
+  real, unseen = jax.jit(game.reset)(key), jax.jit(late.reset)(key)
+  for t in range(6):
+    actions = jax.random.uniform(jax.random.PRNGKey(t), (2, game.act_dim), minval=-1.0, maxval=1.0).at[1].set(0.0)
+    real, unseen = real_step(real, actions), late_step(unseen, actions)
+    np.testing.assert_array_equal(np.asarray(unseen.obs), np.asarray(real.obs))
+  with pytest.raises(ValueError):
+    game.opponent_blind(0, view="moving")
+  with pytest.raises(ValueError):
+    game.opponent_blind(0, touch_only=True, view="still")
+  with pytest.raises(ValueError):
+    confirm.ConfirmConfig(unseen_view="moving")
+
+
 def test_a_checkpoints_condition_names_are_the_runs():
   """`study._checkpoint_conditions` names a checkpoint's share axis as `conditions_of` named the run's (the
   fall criterion's unseen condition included, and absent from a checkpoint written before it existed)."""
