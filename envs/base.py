@@ -341,14 +341,19 @@ class Game:
     data = jax.lax.fori_loop(0, self.frame_skip, lambda _, d: mjx.step(self.model, d), data)
     return mjx.rne_postconstraint(self.model, data)
 
+  def finite_physics(self, prev: mjx.Data, actions: jax.Array) -> tuple[mjx.Data, jax.Array]:
+    """(data, finite): `physics` on the clipped `actions` [2, act_dim]; where its qpos or qvel is not finite,
+    the last finite data (`prev`) is kept, so that nothing non-finite reaches observations, rewards or other
+    envs."""
+    data = self.physics(prev, self.clip_actions(actions).reshape(-1))
+    finite = jnp.all(jnp.isfinite(data.qpos)) & jnp.all(jnp.isfinite(data.qvel))
+    return jax.tree.map(lambda new, old: jnp.where(finite, new, old), data, prev), finite
+
   def step(self, state: State, actions: jax.Array) -> State:
     prev = state.data
-    data = self.physics(prev, self.clip_actions(actions).reshape(-1))
+    # A non-finite physics state ends the game with no winner (README: run-to-goal also ends so).
+    data, finite = self.finite_physics(prev, actions)
     step = state.step + 1
-    finite = jnp.all(jnp.isfinite(data.qpos)) & jnp.all(jnp.isfinite(data.qvel))
-    # A non-finite physics state ends the game with no winner (README: run-to-goal also ends so). The last
-    # finite data is kept so that nothing non-finite reaches observations, rewards or other envs.
-    data = jax.tree.map(lambda new, old: jnp.where(finite, new, old), data, prev)
     reward, terminated, winner, metrics, info_update = self._evaluate(prev, data, actions, state.info, step)
     info = {**state.info, **info_update}
     reward = jnp.where(finite, reward, 0.0)
@@ -423,11 +428,8 @@ class _OpponentBlind:
     if self.blind_view == "still":
       # The ghost world: the same game with the opponent's actions zeroed, stepped with the player's own; its
       # last finite data is kept, as the game's is. Once the game has ended the rollout freezes the state.
-      ghost = state.info["blind_ghost"]
       still = jnp.asarray(actions).at[1 - self.blind_seat].set(0.0)
-      moved = self.physics(ghost, self.clip_actions(still).reshape(-1))
-      finite = jnp.all(jnp.isfinite(moved.qpos)) & jnp.all(jnp.isfinite(moved.qvel))
-      ghost = jax.tree.map(lambda a, b: jnp.where(finite, a, b), moved, ghost)
+      ghost, _ = self.finite_physics(state.info["blind_ghost"], still)
       opponent = self.agents[1 - self.blind_seat]
       new = new.replace(info={**new.info, "blind_ghost": ghost, "blind_opponent_qpos": ghost.qpos[opponent.qpos]})
     return new.replace(obs=self._blind_obs(new.data, new.info, new.step, new.obs))
