@@ -227,8 +227,9 @@ class Game:
 
   def opponent_blind(self, seat: int, touch_only: bool = False, from_step: int = 0, view: str = "reset") -> Game:
     """This game, physics and rules unchanged, where the player in `seat` does not perceive its opponent: its
-    observation is computed with the opponent's qpos held at its reset value (every field our observations
-    derive from the opponent: its qpos, the sumo distances) and with the contact forces that the opponent
+    observation is computed with the opponent's qpos replaced (held at its reset value, or with `view="still"`
+    a still opponent's: below; every field our observations derive from the opponent: its qpos, the sumo
+    distances) and with the contact forces that the opponent
     exerts taken out of its own `cfrc_ext` (`cfrc_ext_without_opponent`). The opponent still moves, collides
     and pushes. `touch_only`: the player still sees its opponent (its qpos as it is) and only does not feel
     it (the contact forces taken out): the confirmation stage's touch-blind condition (`pcx.detect.confirm`):
